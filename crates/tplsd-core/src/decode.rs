@@ -1,0 +1,396 @@
+//! Tri-point decoding: from a root-point map, an optional line map and a displacement map to
+//! line segments.
+//!
+//! The pipeline, per image:
+//! 1. score = f(root) * f(line)^alpha (PFM; `f` is the sigmoid when the maps are logits);
+//! 2. a pixel is a peak when its score equals the maximum of the `k x k` window around it
+//!    (max-pool NMS; the window is cut at the map border, as with PyTorch's `max_pool2d` padding);
+//! 3. peaks with score > `threshold` are ranked by descending score, ties by ascending row-major
+//!    index, and the first `top_k` kept;
+//! 4. each peak `(c, r)` gives `start = (c, r) + disp[0..2]`, `end = (c, r) + disp[2..4]` in map
+//!    pixels; segments not longer than `min_length` map pixels are dropped;
+//! 5. coordinates are scaled to the image, clipped to it and put in canonical endpoint order.
+//!
+//! See [`crate::segment`] for the coordinate convention.
+
+use ndarray::{ArrayView2, ArrayView3, ArrayViewD, Axis, Ix2, Ix3};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result, Segment};
+
+/// Decoder settings. [`Default`] is [`DecodeConfig::tplsd`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DecodeConfig {
+    /// PFM exponent: score = root * line^alpha. 0 disables PFM; ignored without a line map.
+    pub alpha: f32,
+    /// Whether the root and line maps are logits (the sigmoid is applied) or probabilities.
+    pub logits: bool,
+    /// NMS window size in map pixels; odd, at least 1 (1 keeps every pixel).
+    pub nms_kernel: usize,
+    /// A peak is kept when its score is strictly greater than this.
+    pub threshold: f32,
+    /// Keep at most this many peaks (the highest scores), before the length filter.
+    pub top_k: Option<usize>,
+    /// When positive, drop segments whose length in map pixels is not greater than this.
+    pub min_length: f32,
+    /// Map-to-image scale `[sx, sy]`: image coordinate = map coordinate * scale.
+    pub scale: [f32; 2],
+    /// Clip segments to the image `[0, W_map * sx] x [0, H_map * sy]`, keeping their direction.
+    pub clip: bool,
+    /// Put endpoints in canonical order (start = left-most; for vertical segments the upper one).
+    pub canonical_order: bool,
+}
+
+impl Default for DecodeConfig {
+    fn default() -> Self {
+        Self::tplsd()
+    }
+}
+
+impl DecodeConfig {
+    /// TP-LSD's decoding (authors' demo): PFM alpha 0.5, probabilities, 5x5 NMS, threshold 0.25,
+    /// no top-K, no length filter.
+    pub fn tplsd() -> Self {
+        DecodeConfig {
+            alpha: 0.5,
+            logits: false,
+            nms_kernel: 5,
+            threshold: 0.25,
+            top_k: None,
+            min_length: 0.0,
+            scale: [1.0, 1.0],
+            clip: true,
+            canonical_order: true,
+        }
+    }
+
+    /// M-LSD's own decoding: no line map, probabilities (its graph applies the sigmoid), 3x3 NMS,
+    /// top-200 peaks, threshold 0.1, segments longer than 20 map pixels.
+    pub fn mlsd() -> Self {
+        DecodeConfig { alpha: 0.0, nms_kernel: 3, threshold: 0.1, top_k: Some(200), min_length: 20.0, ..Self::tplsd() }
+    }
+
+    /// The preset of a model family by name: `"tplsd"` or `"mlsd"`.
+    pub fn preset(name: &str) -> Result<Self> {
+        match name {
+            "tplsd" => Ok(Self::tplsd()),
+            "mlsd" => Ok(Self::mlsd()),
+            other => Err(Error::InvalidValue(format!("unknown decoder preset {other:?}; expected \"tplsd\" or \"mlsd\""))),
+        }
+    }
+
+    /// Checks every field's range.
+    pub fn validate(&self) -> Result<()> {
+        if self.nms_kernel == 0 || self.nms_kernel % 2 == 0 {
+            return Err(Error::InvalidValue(format!("nms_kernel must be odd and >= 1, got {}", self.nms_kernel)));
+        }
+        if !(self.alpha.is_finite() && self.alpha >= 0.0) {
+            return Err(Error::InvalidValue(format!("alpha must be finite and >= 0, got {}", self.alpha)));
+        }
+        if self.threshold.is_nan() {
+            return Err(Error::InvalidValue("threshold is NaN".into()));
+        }
+        if !(self.min_length.is_finite() && self.min_length >= 0.0) {
+            return Err(Error::InvalidValue(format!("min_length must be finite and >= 0, got {}", self.min_length)));
+        }
+        if !self.scale.iter().all(|s| s.is_finite() && *s > 0.0) {
+            return Err(Error::InvalidValue(format!("scale must be finite and > 0, got {:?}", self.scale)));
+        }
+        Ok(())
+    }
+}
+
+/// The maps of one image, as views of any layout: `root` and `line` are `(H, W)`,
+/// `disp` is `(4, H, W)` with channels `(dx_start, dy_start, dx_end, dy_end)` in map pixels.
+/// An NHWC displacement map `(H, W, 4)` becomes `(4, H, W)` without a copy through
+/// `view.permuted_axes([2, 0, 1])`, or use [`Maps::from_dyn`].
+#[derive(Clone, Debug)]
+pub struct Maps<'a> {
+    /// Root-point (center) map.
+    pub root: ArrayView2<'a, f32>,
+    /// Displacement map, channels first.
+    pub disp: ArrayView3<'a, f32>,
+    /// Optional line segmentation map, for PFM.
+    pub line: Option<ArrayView2<'a, f32>>,
+}
+
+impl<'a> Maps<'a> {
+    /// Checks that the shapes agree.
+    pub fn new(root: ArrayView2<'a, f32>, disp: ArrayView3<'a, f32>, line: Option<ArrayView2<'a, f32>>) -> Result<Self> {
+        let (h, w) = root.dim();
+        if disp.dim() != (4, h, w) {
+            return Err(Error::Shape(format!("displacement map has shape {:?}, expected (4, {h}, {w}) to match the root map", disp.shape())));
+        }
+        if let Some(l) = &line {
+            if l.dim() != (h, w) {
+                return Err(Error::Shape(format!("line map has shape {:?}, expected ({h}, {w}) to match the root map", l.shape())));
+            }
+        }
+        Ok(Maps { root, disp, line })
+    }
+
+    /// Accepts the layouts models produce: root and line as `(H, W)`, `(1, H, W)`, `(1, 1, H, W)`,
+    /// `(H, W, 1)` or `(1, H, W, 1)`; displacement as `(4, H, W)` or `(H, W, 4)`, with or without a
+    /// leading batch axis of size 1. No data is copied.
+    pub fn from_dyn(root: ArrayViewD<'a, f32>, disp: ArrayViewD<'a, f32>, line: Option<ArrayViewD<'a, f32>>) -> Result<Self> {
+        let root = squeeze_score_map(root, "root")?;
+        let line = line.map(|l| squeeze_score_map(l, "line")).transpose()?;
+        let (h, w) = root.dim();
+        let mut d = disp;
+        while d.ndim() > 3 && d.shape()[0] == 1 {
+            d = d.index_axis_move(Axis(0), 0);
+        }
+        let shape = d.shape().to_vec();
+        let disp = match shape.as_slice() {
+            [4, a, b] if (*a, *b) == (h, w) => d.into_dimensionality::<Ix3>().expect("checked ndim"),
+            [a, b, 4] if (*a, *b) == (h, w) => d.into_dimensionality::<Ix3>().expect("checked ndim").permuted_axes([2, 0, 1]),
+            _ => {
+                return Err(Error::Shape(format!(
+                    "displacement map has shape {shape:?}; expected (4, {h}, {w}) or ({h}, {w}, 4) to match the root map"
+                )));
+            }
+        };
+        Maps::new(root, disp, line)
+    }
+
+    /// Map height and width.
+    pub fn dim(&self) -> (usize, usize) {
+        self.root.dim()
+    }
+}
+
+fn squeeze_score_map<'a>(mut a: ArrayViewD<'a, f32>, name: &str) -> Result<ArrayView2<'a, f32>> {
+    let original = a.shape().to_vec();
+    while a.ndim() > 2 && a.shape()[0] == 1 {
+        a = a.index_axis_move(Axis(0), 0);
+    }
+    if a.ndim() == 3 && a.shape()[2] == 1 {
+        a = a.index_axis_move(Axis(2), 0);
+    }
+    a.into_dimensionality::<Ix2>()
+        .map_err(|_| Error::Shape(format!("{name} map has shape {original:?}; expected (H, W), (1, H, W), (1, 1, H, W) or (1, H, W, 1)")))
+}
+
+/// A root point kept by NMS and the threshold.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Peak {
+    /// Map row.
+    pub row: usize,
+    /// Map column.
+    pub col: usize,
+    /// Fused score (after sigmoid and PFM).
+    pub score: f32,
+}
+
+#[inline]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// The fused score map, row-major: `f(root) * f(line)^alpha`. Errors on NaN.
+fn score_map(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<f32>> {
+    let f = |v: f32| if cfg.logits { sigmoid(v) } else { v };
+    let mut scores: Vec<f32> = maps.root.iter().map(|&v| f(v)).collect();
+    if let Some(line) = maps.line.as_ref().filter(|_| cfg.alpha != 0.0) {
+        for (s, &l) in scores.iter_mut().zip(line.iter()) {
+            let l = f(l);
+            // sqrt for the common alpha = 0.5: exact and what numpy and torch compute for it.
+            let g = if cfg.alpha == 0.5 {
+                l.sqrt()
+            } else if cfg.alpha == 1.0 {
+                l
+            } else {
+                l.powf(cfg.alpha)
+            };
+            *s *= g;
+        }
+        if let Some(i) = line.iter().position(|v| v.is_nan()) {
+            let w = maps.root.ncols();
+            return Err(Error::NonFinite(format!("line map is NaN at row {}, column {}", i / w, i % w)));
+        }
+    }
+    if let Some(i) = maps.root.iter().position(|v| v.is_nan()) {
+        let w = maps.root.ncols();
+        return Err(Error::NonFinite(format!("root map is NaN at row {}, column {}", i / w, i % w)));
+    }
+    Ok(scores)
+}
+
+/// The root points of one image: NMS peaks with score > threshold, best first, at most `top_k`.
+pub fn peaks(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Peak>> {
+    cfg.validate()?;
+    let (h, w) = maps.dim();
+    if h == 0 || w == 0 {
+        return Ok(Vec::new());
+    }
+    let scores = score_map(maps, cfg)?;
+    let r = cfg.nms_kernel / 2;
+    let mut found: Vec<(f32, usize)> = Vec::new();
+    for row in 0..h {
+        let (r0, r1) = (row.saturating_sub(r), (row + r).min(h - 1));
+        for col in 0..w {
+            let s = scores[row * w + col];
+            if !(s > cfg.threshold) {
+                continue;
+            }
+            let (c0, c1) = (col.saturating_sub(r), (col + r).min(w - 1));
+            let is_peak = (r0..=r1).all(|rr| scores[rr * w + c0..=rr * w + c1].iter().all(|&v| v <= s));
+            if is_peak {
+                found.push((s, row * w + col));
+            }
+        }
+    }
+    // Descending score, ties by ascending flat index: a total order, so results are deterministic.
+    let order = |a: &(f32, usize), b: &(f32, usize)| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1));
+    if let Some(k) = cfg.top_k {
+        if k < found.len() {
+            if k == 0 {
+                found.clear();
+            } else {
+                found.select_nth_unstable_by(k - 1, order);
+                found.truncate(k);
+            }
+        }
+    }
+    found.sort_unstable_by(order);
+    Ok(found.into_iter().map(|(score, i)| Peak { row: i / w, col: i % w, score }).collect())
+}
+
+/// Decodes one image's maps into segments sorted by descending score.
+///
+/// ```
+/// use ndarray::{Array2, Array3};
+/// use tplsd_core::decode::{decode, DecodeConfig, Maps};
+///
+/// let mut root = Array2::<f32>::zeros((8, 8));
+/// root[[4, 3]] = 0.9; // a root point at x = 3, y = 4
+/// let mut disp = Array3::<f32>::zeros((4, 8, 8));
+/// disp[[0, 4, 3]] = -2.0; // start = (1, 4)
+/// disp[[2, 4, 3]] = 2.0; // end = (5, 4)
+/// let maps = Maps::new(root.view(), disp.view(), None).unwrap();
+/// let segments = decode(&maps, &DecodeConfig { scale: [2.0, 2.0], ..DecodeConfig::tplsd() }).unwrap();
+/// assert_eq!(segments[0].to_array(), [2.0, 8.0, 10.0, 8.0]);
+/// ```
+pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
+    let (h, w) = maps.dim();
+    let (bw, bh) = (w as f32 * cfg.scale[0], h as f32 * cfg.scale[1]);
+    let mut out = Vec::new();
+    for p in peaks(maps, cfg)? {
+        let d = [0, 1, 2, 3].map(|c| maps.disp[[c, p.row, p.col]]);
+        if !d.iter().all(|v| v.is_finite()) {
+            return Err(Error::NonFinite(format!("displacement at row {}, column {} is {d:?}", p.row, p.col)));
+        }
+        // Length from the displacements, as M-LSD computes it, so that the filter matches exactly.
+        if cfg.min_length > 0.0 && ((d[0] - d[2]).powi(2) + (d[1] - d[3]).powi(2)).sqrt() <= cfg.min_length {
+            continue;
+        }
+        let (x, y) = (p.col as f32, p.row as f32);
+        let mut s = Segment::new(
+            (x + d[0]) * cfg.scale[0],
+            (y + d[1]) * cfg.scale[1],
+            (x + d[2]) * cfg.scale[0],
+            (y + d[3]) * cfg.scale[1],
+            p.score,
+        );
+        if cfg.clip {
+            // The root point lies inside the image, so some part of the segment always does.
+            s = s.clipped(bw, bh).unwrap_or(s);
+        }
+        out.push(if cfg.canonical_order { s.canonical() } else { s });
+    }
+    Ok(out)
+}
+
+/// Decodes many images in parallel (rayon). The result for image `i` is at index `i`.
+pub fn decode_batch(maps: &[Maps], cfg: &DecodeConfig) -> Result<Vec<Vec<Segment>>> {
+    cfg.validate()?;
+    maps.par_iter()
+        .enumerate()
+        .map(|(i, m)| decode(m, cfg).map_err(|e| Error::InvalidValue(format!("image {i}: {e}"))))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::{Array2, Array3};
+
+    fn maps_with(root: &Array2<f32>, disp: &Array3<f32>) -> Vec<Peak> {
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        peaks(&m, &DecodeConfig { threshold: 0.0, ..DecodeConfig::tplsd() }).unwrap()
+    }
+
+    #[test]
+    fn plateau_keeps_every_equal_pixel_and_orders_by_index() {
+        let mut root = Array2::<f32>::zeros((6, 6));
+        root[[2, 2]] = 0.5;
+        root[[2, 3]] = 0.5;
+        let p = maps_with(&root, &Array3::zeros((4, 6, 6)));
+        assert_eq!(p.iter().map(|p| (p.row, p.col)).collect::<Vec<_>>(), vec![(2, 2), (2, 3)]);
+    }
+
+    #[test]
+    fn nan_is_an_error_not_a_panic() {
+        let mut root = Array2::<f32>::zeros((4, 4));
+        root[[1, 2]] = f32::NAN;
+        let disp = Array3::zeros((4, 4, 4));
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        let e = decode(&m, &DecodeConfig::tplsd()).unwrap_err();
+        assert!(e.to_string().contains("row 1, column 2"), "{e}");
+    }
+
+    #[test]
+    fn nan_displacement_at_a_peak_is_an_error() {
+        let mut root = Array2::<f32>::zeros((4, 4));
+        root[[1, 1]] = 0.9;
+        let mut disp = Array3::zeros((4, 4, 4));
+        disp[[3, 1, 1]] = f32::INFINITY;
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        assert!(matches!(decode(&m, &DecodeConfig::tplsd()), Err(Error::NonFinite(_))));
+    }
+
+    #[test]
+    fn empty_maps_give_no_segments() {
+        let root = Array2::<f32>::zeros((0, 5));
+        let disp = Array3::zeros((4, 0, 5));
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        assert!(decode(&m, &DecodeConfig::tplsd()).unwrap().is_empty());
+    }
+
+    #[test]
+    fn bad_config_and_shapes_are_errors() {
+        let root = Array2::<f32>::zeros((4, 4));
+        let disp = Array3::zeros((4, 4, 5));
+        assert!(Maps::new(root.view(), disp.view(), None).is_err());
+        let disp = Array3::zeros((4, 4, 4));
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        assert!(decode(&m, &DecodeConfig { nms_kernel: 4, ..Default::default() }).is_err());
+        assert!(DecodeConfig::preset("nope").is_err());
+    }
+
+    #[test]
+    fn from_dyn_reads_nhwc_without_copy() {
+        let root = ndarray::Array4::<f32>::zeros((1, 5, 6, 1));
+        let disp = ndarray::Array4::<f32>::zeros((1, 5, 6, 4));
+        let m = Maps::from_dyn(root.view().into_dyn(), disp.view().into_dyn(), None).unwrap();
+        assert_eq!(m.disp.dim(), (4, 5, 6));
+        assert_eq!(m.disp.as_ptr(), disp.as_ptr());
+    }
+
+    #[test]
+    fn top_k_zero_and_length_filter() {
+        let mut root = Array2::<f32>::zeros((8, 8));
+        root[[1, 1]] = 0.9;
+        root[[6, 6]] = 0.8;
+        let mut disp = Array3::<f32>::zeros((4, 8, 8));
+        disp[[2, 6, 6]] = 5.0; // long segment at the second peak only
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        let cfg = DecodeConfig { min_length: 1.0, ..DecodeConfig::tplsd() };
+        let s = decode(&m, &cfg).unwrap();
+        assert_eq!(s.len(), 1);
+        assert_eq!(s[0].score, 0.8);
+        assert!(decode(&m, &DecodeConfig { top_k: Some(0), ..cfg }).unwrap().is_empty());
+    }
+}

@@ -1,0 +1,66 @@
+//! The one error type of `tplsd-core`.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in `tplsd-core`. Messages name the file, the shape or the value.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum Error {
+    /// An array has a shape the operation cannot use.
+    #[error("shape error: {0}")]
+    Shape(String),
+    /// A configuration or argument value is out of its range.
+    #[error("invalid value: {0}")]
+    InvalidValue(String),
+    /// A map or a coordinate holds NaN (or infinity where a finite value is required).
+    #[error("non-finite value: {0}")]
+    NonFinite(String),
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// An image could not be decoded or encoded.
+    #[error("{path}: cannot read image: {message}")]
+    Image {
+        /// The file (empty for in-memory images).
+        path: PathBuf,
+        /// The decoder's message.
+        message: String,
+    },
+    /// A JSON, npz, mat or spec file is malformed.
+    #[error("{path}: {message}")]
+    Format {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong, naming the entry.
+        message: String,
+    },
+    /// The ONNX Runtime library could not be found or loaded, or a model could not be run.
+    #[error("onnx runtime: {0}")]
+    Runtime(String),
+    /// A model's inputs or outputs do not match its [`ModelSpec`](crate::infer::ModelSpec).
+    #[error("model does not match its spec: {0}")]
+    Model(String),
+}
+
+/// `Result` with [`Error`].
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io { path: path.into(), source }
+    }
+    pub(crate) fn format(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
+        Error::Format { path: path.into(), message: message.into() }
+    }
+}
+
+impl From<ort::Error> for Error {
+    fn from(e: ort::Error) -> Self {
+        Error::Runtime(e.to_string())
+    }
+}

@@ -1,0 +1,187 @@
+//! What a model needs around it: input size, layout, colour order, normalisation, output names and
+//! decoder defaults.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::decode::DecodeConfig;
+use crate::{Error, Result};
+
+/// The ONNX metadata key under which `tplsd export` stores a model's spec as JSON.
+pub const METADATA_KEY: &str = "tplsd_spec";
+
+/// Axis order of the input tensor.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Layout {
+    /// `[1, C, H, W]`.
+    Nchw,
+    /// `[1, H, W, C]`.
+    Nhwc,
+}
+
+/// Channels of the input tensor.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Color {
+    /// Red, green, blue.
+    Rgb,
+    /// Blue, green, red (OpenCV order; TP-LSD's).
+    Bgr,
+    /// Red, green, blue and a fourth channel of ones (M-LSD's).
+    RgbOnes,
+}
+
+/// Pixel normalisation, applied after resizing.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Normalize {
+    /// Values stay in 0..255 (M-LSD).
+    None,
+    /// Values divided by 255.
+    Unit,
+    /// TP-LSD's lighting normalisation of the HSV value channel,
+    /// `V' = clip(V - blur(V) + 127.5, 0, 255)`, then division by 255.
+    TplsdLighting,
+    /// `(v / 255 - mean) / std` per channel, in the tensor's channel order.
+    MeanStd {
+        /// Per-channel mean.
+        mean: [f32; 3],
+        /// Per-channel standard deviation.
+        std: [f32; 3],
+    },
+}
+
+/// Resampling used to bring the image to the input size (aspect ratio is not kept).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Resize {
+    /// Bilinear with pixel-centre alignment (OpenCV's `INTER_LINEAR`).
+    Bilinear,
+    /// Pixel-area averaging when shrinking, bilinear when enlarging (OpenCV's `INTER_AREA`).
+    Area,
+}
+
+/// Everything a detector needs to know about a model.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSpec {
+    /// Model family or name, for messages and reports.
+    pub family: String,
+    /// Input name; `None` takes the model's first input.
+    #[serde(default)]
+    pub input_name: Option<String>,
+    /// Input `[height, width]`; `None` reads it from the model's (static) input shape.
+    #[serde(default)]
+    pub input_size: Option<[usize; 2]>,
+    /// Input axis order.
+    pub layout: Layout,
+    /// Input channels.
+    pub color: Color,
+    /// Pixel normalisation.
+    pub normalize: Normalize,
+    /// Resampling to the input size.
+    pub resize: Resize,
+    /// Output holding the root-point (center) map.
+    pub root_output: String,
+    /// Output holding the 4-channel displacement map.
+    pub disp_output: String,
+    /// Output holding the line segmentation map, if the model has one.
+    #[serde(default)]
+    pub line_output: Option<String>,
+    /// Decoder defaults; `scale` is ignored (the detector sets it from the image and map sizes).
+    #[serde(default)]
+    pub decode: DecodeConfig,
+}
+
+impl ModelSpec {
+    /// TP-LSD as published: BGR, NCHW, lighting normalisation, bilinear resize, outputs
+    /// `root`, `disp`, `line` (the names `tplsd export` writes), TP-LSD decoding.
+    pub fn tplsd() -> Self {
+        ModelSpec {
+            family: "tplsd".into(),
+            input_name: None,
+            input_size: None,
+            layout: Layout::Nchw,
+            color: Color::Bgr,
+            normalize: Normalize::TplsdLighting,
+            resize: Resize::Bilinear,
+            root_output: "root".into(),
+            disp_output: "disp".into(),
+            line_output: Some("line".into()),
+            decode: DecodeConfig::tplsd(),
+        }
+    }
+
+    /// M-LSD's `*_maps.onnx`: RGB plus ones, 0..255, NHWC, area resize, outputs `scores` and
+    /// `offsets`, M-LSD's own decoding.
+    pub fn mlsd() -> Self {
+        ModelSpec {
+            family: "mlsd".into(),
+            layout: Layout::Nhwc,
+            color: Color::RgbOnes,
+            normalize: Normalize::None,
+            resize: Resize::Area,
+            root_output: "scores".into(),
+            disp_output: "offsets".into(),
+            line_output: None,
+            decode: DecodeConfig::mlsd(),
+            ..Self::tplsd()
+        }
+    }
+
+    /// A built-in preset by name (`"tplsd"`, `"mlsd"`).
+    pub fn preset(name: &str) -> Result<Self> {
+        match name {
+            "tplsd" => Ok(Self::tplsd()),
+            "mlsd" => Ok(Self::mlsd()),
+            other => Err(Error::InvalidValue(format!("unknown model spec preset {other:?}; expected \"tplsd\", \"mlsd\" or a JSON file"))),
+        }
+    }
+
+    /// Parses a spec from JSON text; `origin` names the source in errors.
+    pub fn from_json(text: &str, origin: &Path) -> Result<Self> {
+        let spec: ModelSpec = serde_json::from_str(text).map_err(|e| Error::format(origin, format!("invalid model spec: {e}")))?;
+        spec.decode.validate().map_err(|e| Error::format(origin, e.to_string()))?;
+        Ok(spec)
+    }
+
+    /// A preset name, or else a path to a JSON file.
+    pub fn from_name_or_file(s: &str) -> Result<Self> {
+        if let Ok(spec) = Self::preset(s) {
+            return Ok(spec);
+        }
+        let path = Path::new(s);
+        if !path.exists() {
+            return Err(Error::InvalidValue(format!("{s:?} is neither a spec preset (\"tplsd\", \"mlsd\") nor an existing JSON file")));
+        }
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Self::from_json(&text, path)
+    }
+
+    /// The spec as JSON (what `tplsd export` stores under [`METADATA_KEY`]).
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("a spec always serialises")
+    }
+
+    /// Number of input channels.
+    pub fn channels(&self) -> usize {
+        if self.color == Color::RgbOnes { 4 } else { 3 }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn json_round_trip_and_errors() {
+        for spec in [ModelSpec::tplsd(), ModelSpec::mlsd()] {
+            assert_eq!(ModelSpec::from_json(&spec.to_json(), Path::new("x.json")).unwrap(), spec);
+        }
+        let e = ModelSpec::from_json("{\"family\": 3}", Path::new("bad.json")).unwrap_err();
+        assert!(e.to_string().starts_with("bad.json: invalid model spec"), "{e}");
+        assert!(ModelSpec::from_name_or_file("no-such-spec").is_err());
+    }
+}

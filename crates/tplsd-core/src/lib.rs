@@ -1,0 +1,12 @@
+#![doc = include_str!("../README.md")]
+#![deny(missing_docs)]
+
+pub mod decode;
+mod error;
+pub mod infer;
+pub mod segment;
+
+pub use decode::{DecodeConfig, Maps, Peak, decode, decode_batch, peaks};
+pub use error::{Error, Result};
+pub use infer::{Detector, ModelSpec};
+pub use segment::Segment;

@@ -1,0 +1,102 @@
+//! The line segment type and the coordinate convention used everywhere in tplsd.
+//!
+//! **Coordinates.** The origin is the top-left corner of the image, x points right, y points down,
+//! units are pixels of the image the coordinates refer to. An image of width `W` and height `H`
+//! spans `[0, W] x [0, H]`. A map pixel at row `r`, column `c` has map coordinate `(c, r)`
+//! (no half-pixel offset, as in the TP-LSD and M-LSD reference decoders), and map coordinates become
+//! image coordinates by multiplying with the map-to-image scale `(sx, sy)`.
+
+use glam::Vec2;
+use serde::{Deserialize, Serialize};
+
+/// A line segment with a confidence score.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Segment {
+    /// First endpoint. After canonical ordering: the left-most one; for a vertical segment, the upper one.
+    pub start: Vec2,
+    /// Second endpoint.
+    pub end: Vec2,
+    /// Confidence; larger is more confident.
+    pub score: f32,
+}
+
+impl Segment {
+    /// A segment from `(x1, y1, x2, y2)` and a score.
+    pub fn new(x1: f32, y1: f32, x2: f32, y2: f32, score: f32) -> Self {
+        Segment { start: Vec2::new(x1, y1), end: Vec2::new(x2, y2), score }
+    }
+
+    /// Euclidean length.
+    pub fn length(&self) -> f32 {
+        self.start.distance(self.end)
+    }
+
+    /// Midpoint (TP-LSD's root point).
+    pub fn midpoint(&self) -> Vec2 {
+        (self.start + self.end) * 0.5
+    }
+
+    /// `[x1, y1, x2, y2]`.
+    pub fn to_array(&self) -> [f32; 4] {
+        [self.start.x, self.start.y, self.end.x, self.end.y]
+    }
+
+    /// The same segment with TP-LSD's endpoint order: start is the left-most endpoint; when both
+    /// have the same x, start is the upper one (smaller y).
+    pub fn canonical(self) -> Self {
+        let swap = self.end.x < self.start.x || (self.end.x == self.start.x && self.end.y < self.start.y);
+        if swap { Segment { start: self.end, end: self.start, score: self.score } } else { self }
+    }
+
+    /// Clips the segment to the rectangle `[0, w] x [0, h]`, keeping its direction (Liang-Barsky).
+    /// Returns `None` when no part of it lies inside.
+    pub fn clipped(self, w: f32, h: f32) -> Option<Self> {
+        let d = self.end - self.start;
+        let (mut t0, mut t1) = (0.0f32, 1.0f32);
+        for (p, q) in [(-d.x, self.start.x), (d.x, w - self.start.x), (-d.y, self.start.y), (d.y, h - self.start.y)] {
+            if p == 0.0 {
+                if q < 0.0 {
+                    return None;
+                }
+            } else {
+                let t = q / p;
+                if p < 0.0 {
+                    t0 = t0.max(t);
+                } else {
+                    t1 = t1.min(t);
+                }
+            }
+        }
+        if t0 > t1 {
+            return None;
+        }
+        // Endpoints already inside keep their exact values.
+        let start = if t0 > 0.0 { self.start + d * t0 } else { self.start };
+        let end = if t1 < 1.0 { self.start + d * t1 } else { self.end };
+        Some(Segment { start, end, score: self.score })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn canonical_order() {
+        let s = Segment::new(5.0, 1.0, 2.0, 3.0, 0.5).canonical();
+        assert_eq!(s.to_array(), [2.0, 3.0, 5.0, 1.0]);
+        let v = Segment::new(4.0, 9.0, 4.0, 2.0, 0.5).canonical();
+        assert_eq!(v.to_array(), [4.0, 2.0, 4.0, 9.0]);
+    }
+
+    #[test]
+    fn clipping_keeps_direction() {
+        let s = Segment::new(-10.0, 5.0, 10.0, 5.0, 1.0).clipped(8.0, 8.0).unwrap();
+        assert_eq!(s.to_array(), [0.0, 5.0, 8.0, 5.0]);
+        let d = Segment::new(-2.0, -2.0, 4.0, 4.0, 1.0).clipped(10.0, 10.0).unwrap();
+        assert_eq!(d.to_array(), [0.0, 0.0, 4.0, 4.0]);
+        assert!(Segment::new(-5.0, -5.0, -1.0, -1.0, 1.0).clipped(10.0, 10.0).is_none());
+        let inside = Segment::new(1.0, 2.0, 3.0, 4.0, 1.0);
+        assert_eq!(inside.clipped(10.0, 10.0), Some(inside));
+    }
+}
