@@ -268,7 +268,7 @@ impl Detector {
         self.input_size
     }
 
-    /// Runs preprocessing and the model; returns every output by name.
+    /// Runs preprocessing and the model; returns every output by name (integer outputs as f32).
     pub fn run(&self, image: &DynamicImage) -> Result<Outputs> {
         if image.width() == 0 || image.height() == 0 {
             return Err(Error::Shape(format!("image is {}x{}; it needs at least one pixel", image.width(), image.height())));
@@ -279,9 +279,17 @@ impl Detector {
         let outputs = session.run(ort::inputs![self.input_name.as_str() => input])?;
         let mut out = Outputs::new();
         for (name, value) in outputs.iter() {
-            if let Ok(a) = value.try_extract_array::<f32>() {
-                out.insert(name.to_string(), a.to_owned());
-            }
+            // Integer outputs (peak indices of graphs with decoding baked in) are exact in f32 below 2^24.
+            let a = if let Ok(a) = value.try_extract_array::<f32>() {
+                a.to_owned()
+            } else if let Ok(a) = value.try_extract_array::<i32>() {
+                a.mapv(|v| v as f32)
+            } else if let Ok(a) = value.try_extract_array::<i64>() {
+                a.mapv(|v| v as f32)
+            } else {
+                return Err(Error::Model(format!("output {name:?} is not a float or integer tensor")));
+            };
+            out.insert(name.to_string(), a);
         }
         Ok(out)
     }
