@@ -1,1 +1,327 @@
-use pyo3::prelude::*; #[pymodule] fn _core(_m: &Bound<PyModule>) -> PyResult<()> { Ok(()) }
+//! `tplsd._core`: thin PyO3 bindings of tplsd-core. Each function checks and converts its
+//! arguments, runs the core with the GIL released (`py.detach`), maps errors in [`to_py`] and
+//! wraps the result as numpy arrays. The Python API lives in `python/tplsd`.
+
+use image::DynamicImage;
+use ndarray::{Array1, Array2, ArrayViewD};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::create_exception;
+use pyo3::exceptions::PyException;
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyDictMethods};
+use tplsd_core::infer::{self, Detector as CoreDetector, ModelSpec};
+use tplsd_core::{DecodeConfig, Error, Maps, Segment};
+
+create_exception!(tplsd._core, TplsdError, PyException, "Base class of every tplsd error.");
+create_exception!(tplsd._core, ShapeError, TplsdError, "An array has a shape the operation cannot use.");
+create_exception!(tplsd._core, InvalidValueError, TplsdError, "An argument or configuration value is out of range.");
+create_exception!(tplsd._core, NonFiniteError, TplsdError, "A map or coordinate holds NaN or infinity.");
+create_exception!(tplsd._core, TplsdIOError, TplsdError, "A file could not be read or written.");
+create_exception!(tplsd._core, ImageError, TplsdError, "An image could not be decoded.");
+create_exception!(tplsd._core, FormatError, TplsdError, "A JSON, spec or data file is malformed.");
+create_exception!(tplsd._core, RuntimeLoadError, TplsdError, "ONNX Runtime could not be found, loaded or run.");
+create_exception!(tplsd._core, ModelError, TplsdError, "A model does not match its spec.");
+
+/// The one place where core errors become Python exceptions.
+fn to_py(e: Error) -> PyErr {
+    let msg = e.to_string();
+    match e {
+        Error::Shape(_) => ShapeError::new_err(msg),
+        Error::InvalidValue(_) => InvalidValueError::new_err(msg),
+        Error::NonFinite(_) => NonFiniteError::new_err(msg),
+        Error::Io { .. } => TplsdIOError::new_err(msg),
+        Error::Image { .. } => ImageError::new_err(msg),
+        Error::Format { .. } => FormatError::new_err(msg),
+        Error::Runtime(_) => RuntimeLoadError::new_err(msg),
+        Error::Model(_) => ModelError::new_err(msg),
+        _ => TplsdError::new_err(msg),
+    }
+}
+
+/// Decoder settings from a preset name and a dict of overrides (keys as the `DecodeConfig` fields).
+fn decode_config(base: DecodeConfig, preset: Option<&str>, overrides: Option<&Bound<'_, PyDict>>) -> PyResult<DecodeConfig> {
+    let mut c = match preset {
+        Some(p) => DecodeConfig::preset(p).map_err(to_py)?,
+        None => base,
+    };
+    if let Some(d) = overrides {
+        for (k, v) in d.iter() {
+            if v.is_none() {
+                continue;
+            }
+            let key: String = k.extract()?;
+            match key.as_str() {
+                "alpha" => c.alpha = v.extract()?,
+                "logits" => c.logits = v.extract()?,
+                "nms_kernel" => c.nms_kernel = v.extract()?,
+                "threshold" => c.threshold = v.extract()?,
+                "top_k" => c.top_k = Some(v.extract()?),
+                "min_length" => c.min_length = v.extract()?,
+                "scale" => {
+                    c.scale = match v.extract::<f32>() {
+                        Ok(s) => [s, s],
+                        Err(_) => v.extract()?,
+                    }
+                }
+                "clip" => c.clip = v.extract()?,
+                "canonical_order" => c.canonical_order = v.extract()?,
+                other => return Err(InvalidValueError::new_err(format!("unknown decoder option {other:?}"))),
+            }
+        }
+    }
+    c.validate().map_err(to_py)?;
+    Ok(c)
+}
+
+fn segments_to_numpy<'py>(py: Python<'py>, segs: &[Segment]) -> (Bound<'py, PyArray2<f32>>, Bound<'py, PyArray1<f32>>) {
+    let lines = Array2::from_shape_fn((segs.len(), 4), |(i, k)| segs[i].to_array()[k]);
+    let scores = Array1::from_iter(segs.iter().map(|s| s.score));
+    (lines.into_pyarray(py), scores.into_pyarray(py))
+}
+
+fn maps<'a>(root: &'a ArrayViewD<'a, f32>, disp: &'a ArrayViewD<'a, f32>, line: Option<&'a ArrayViewD<'a, f32>>) -> PyResult<Maps<'a>> {
+    Maps::from_dyn(root.view(), disp.view(), line.map(|l| l.view())).map_err(to_py)
+}
+
+type Lines<'py> = (Bound<'py, PyArray2<f32>>, Bound<'py, PyArray1<f32>>);
+
+/// decode(root, disp, line=None, preset=None, options=None) -> (lines (N, 4), scores (N,))
+#[pyfunction]
+#[pyo3(signature = (root, disp, line=None, preset=None, options=None))]
+fn decode<'py>(
+    py: Python<'py>,
+    root: PyReadonlyArrayDyn<'py, f32>,
+    disp: PyReadonlyArrayDyn<'py, f32>,
+    line: Option<PyReadonlyArrayDyn<'py, f32>>,
+    preset: Option<&str>,
+    options: Option<&Bound<'py, PyDict>>,
+) -> PyResult<Lines<'py>> {
+    let cfg = decode_config(DecodeConfig::tplsd(), preset, options)?;
+    let (r, d, l) = (root.as_array(), disp.as_array(), line.as_ref().map(|l| l.as_array()));
+    let m = maps(&r, &d, l.as_ref())?;
+    let segs = py.detach(|| tplsd_core::decode(&m, &cfg)).map_err(to_py)?;
+    Ok(segments_to_numpy(py, &segs))
+}
+
+/// decode_batch(roots, disps, lines=None, preset=None, options=None) -> list of (lines, scores).
+/// The first axis of every array is the image; images are decoded in parallel.
+#[pyfunction]
+#[pyo3(signature = (roots, disps, lines=None, preset=None, options=None))]
+fn decode_batch<'py>(
+    py: Python<'py>,
+    roots: PyReadonlyArrayDyn<'py, f32>,
+    disps: PyReadonlyArrayDyn<'py, f32>,
+    lines: Option<PyReadonlyArrayDyn<'py, f32>>,
+    preset: Option<&str>,
+    options: Option<&Bound<'py, PyDict>>,
+) -> PyResult<Vec<Lines<'py>>> {
+    let cfg = decode_config(DecodeConfig::tplsd(), preset, options)?;
+    let n = roots.shape().first().copied().unwrap_or(0);
+    if disps.shape().first() != Some(&n) || lines.as_ref().is_some_and(|l| l.shape().first() != Some(&n)) {
+        return Err(ShapeError::new_err(format!(
+            "batch sizes differ: roots {:?}, disps {:?}, lines {:?}",
+            roots.shape(),
+            disps.shape(),
+            lines.as_ref().map(|l| l.shape().to_vec())
+        )));
+    }
+    let (r, d, l) = (roots.as_array(), disps.as_array(), lines.as_ref().map(|l| l.as_array()));
+    let per_image: Vec<Maps> = (0..n)
+        .map(|i| {
+            let ax = ndarray::Axis(0);
+            Maps::from_dyn(r.index_axis(ax, i), d.index_axis(ax, i), l.as_ref().map(|l| l.index_axis(ax, i))).map_err(to_py)
+        })
+        .collect::<PyResult<_>>()?;
+    let out = py.detach(|| tplsd_core::decode_batch(&per_image, &cfg)).map_err(to_py)?;
+    Ok(out.iter().map(|s| segments_to_numpy(py, s)).collect())
+}
+
+/// peaks(root, disp, line=None, preset=None, options=None) -> (rows_cols (N, 2) int64, scores (N,))
+#[pyfunction]
+#[pyo3(signature = (root, disp, line=None, preset=None, options=None))]
+fn peaks<'py>(
+    py: Python<'py>,
+    root: PyReadonlyArrayDyn<'py, f32>,
+    disp: PyReadonlyArrayDyn<'py, f32>,
+    line: Option<PyReadonlyArrayDyn<'py, f32>>,
+    preset: Option<&str>,
+    options: Option<&Bound<'py, PyDict>>,
+) -> PyResult<(Bound<'py, PyArray2<i64>>, Bound<'py, PyArray1<f32>>)> {
+    let cfg = decode_config(DecodeConfig::tplsd(), preset, options)?;
+    let (r, d, l) = (root.as_array(), disp.as_array(), line.as_ref().map(|l| l.as_array()));
+    let m = maps(&r, &d, l.as_ref())?;
+    let p = py.detach(|| tplsd_core::peaks(&m, &cfg)).map_err(to_py)?;
+    let rc = Array2::from_shape_fn((p.len(), 2), |(i, k)| if k == 0 { p[i].row as i64 } else { p[i].col as i64 });
+    let scores = Array1::from_iter(p.iter().map(|q| q.score));
+    Ok((rc.into_pyarray(py), scores.into_pyarray(py)))
+}
+
+/// init_runtime(path=None) -> str: loads ONNX Runtime (once per process), returns the library path.
+#[pyfunction]
+#[pyo3(signature = (path=None))]
+fn init_runtime(py: Python<'_>, path: Option<std::path::PathBuf>) -> PyResult<String> {
+    let p = py.detach(|| infer::init_runtime(path.as_deref()).map(|p| p.display().to_string()));
+    p.map_err(to_py)
+}
+
+/// spec_json(name_or_file) -> str: a model spec preset or JSON file, validated, as JSON.
+#[pyfunction]
+fn spec_json(name_or_file: &str) -> PyResult<String> {
+    ModelSpec::from_name_or_file(name_or_file).map(|s| s.to_json()).map_err(to_py)
+}
+
+/// An image array (H, W) or (H, W, C), C in 1..=4, uint8, uint16 or float32 (0..1), as an image.
+fn array_to_image(obj: &Bound<'_, PyAny>) -> PyResult<DynamicImage> {
+    fn dims(shape: &[usize]) -> PyResult<(u32, u32, usize)> {
+        let c = match shape.len() {
+            2 => 1,
+            3 if (1..=4).contains(&shape[2]) => shape[2],
+            _ => return Err(ShapeError::new_err(format!("image array has shape {shape:?}; expected (H, W) or (H, W, C) with C in 1..4"))),
+        };
+        let (h, w) = (u32::try_from(shape[0]), u32::try_from(shape[1]));
+        match (h, w) {
+            (Ok(h), Ok(w)) if h > 0 && w > 0 => Ok((w, h, c)),
+            _ => Err(ShapeError::new_err(format!("image array has shape {shape:?}; it needs at least one pixel"))),
+        }
+    }
+    macro_rules! convert {
+        ($t:ty, $luma:ident, $la:ident, $rgb:ident, $rgba:ident) => {
+            if let Ok(a) = obj.cast::<PyArrayDyn<$t>>() {
+                let ro = a.readonly();
+                let v = ro.as_array();
+                let (w, h, c) = dims(v.shape())?;
+                let data: Vec<$t> = v.iter().copied().collect();
+                let bad = || ShapeError::new_err("image buffer size");
+                return Ok(match c {
+                    1 => DynamicImage::$luma(image::ImageBuffer::from_raw(w, h, data).ok_or_else(bad)?),
+                    2 => DynamicImage::$la(image::ImageBuffer::from_raw(w, h, data).ok_or_else(bad)?),
+                    3 => DynamicImage::$rgb(image::ImageBuffer::from_raw(w, h, data).ok_or_else(bad)?),
+                    _ => DynamicImage::$rgba(image::ImageBuffer::from_raw(w, h, data).ok_or_else(bad)?),
+                });
+            }
+        };
+    }
+    convert!(u8, ImageLuma8, ImageLumaA8, ImageRgb8, ImageRgba8);
+    convert!(u16, ImageLuma16, ImageLumaA16, ImageRgb16, ImageRgba16);
+    if let Ok(a) = obj.cast::<PyArrayDyn<f32>>() {
+        let ro = a.readonly();
+        let v = ro.as_array();
+        let (w, h, c) = dims(v.shape())?;
+        // Float images: image has only RGB(A) float formats, so gray (+alpha) is widened.
+        let flat: Vec<f32> = v.iter().copied().collect();
+        let data: Vec<f32> = match c {
+            1 => flat.iter().flat_map(|&g| [g, g, g]).collect(),
+            2 => flat.chunks_exact(2).flat_map(|p| [p[0], p[0], p[0], p[1]]).collect(),
+            _ => flat,
+        };
+        let bad = || ShapeError::new_err("image buffer size");
+        return Ok(if c == 2 || c == 4 {
+            DynamicImage::ImageRgba32F(image::ImageBuffer::from_raw(w, h, data).ok_or_else(bad)?)
+        } else {
+            DynamicImage::ImageRgb32F(image::ImageBuffer::from_raw(w, h, data).ok_or_else(bad)?)
+        });
+    }
+    Err(InvalidValueError::new_err("image arrays must be uint8, uint16 or float32 numpy arrays"))
+}
+
+/// Detector(model_path=None, model_bytes=None, spec=None, provider="cpu", threads=0)
+///
+/// `spec` is a preset name or a JSON file; `None` reads the model's metadata.
+#[pyclass(module = "tplsd._core", frozen)]
+struct Detector {
+    inner: CoreDetector,
+}
+
+#[pymethods]
+impl Detector {
+    #[new]
+    #[pyo3(signature = (model_path=None, model_bytes=None, spec=None, provider="cpu", threads=0))]
+    fn new(py: Python<'_>, model_path: Option<std::path::PathBuf>, model_bytes: Option<Vec<u8>>, spec: Option<&str>, provider: &str, threads: usize) -> PyResult<Self> {
+        let mut b = match (model_path, model_bytes) {
+            (Some(p), None) => CoreDetector::builder(p),
+            (None, Some(bytes)) => CoreDetector::builder_from_bytes(bytes),
+            _ => return Err(InvalidValueError::new_err("give exactly one of model_path and model_bytes")),
+        };
+        if let Some(s) = spec {
+            b = b.spec(ModelSpec::from_name_or_file(s).map_err(to_py)?);
+        }
+        b = b.provider(provider.parse().map_err(to_py)?).threads(threads);
+        let inner = py.detach(|| b.build()).map_err(to_py)?;
+        Ok(Detector { inner })
+    }
+
+    /// The model spec as JSON.
+    #[getter]
+    fn spec_json(&self) -> String {
+        self.inner.spec().to_json()
+    }
+
+    /// Input (height, width).
+    #[getter]
+    fn input_size(&self) -> (usize, usize) {
+        let [h, w] = self.inner.input_size();
+        (h, w)
+    }
+
+    /// detect_path(path, options=None) -> (lines, scores, (width, height))
+    #[pyo3(signature = (path, options=None))]
+    fn detect_path<'py>(&self, py: Python<'py>, path: std::path::PathBuf, options: Option<&Bound<'py, PyDict>>) -> PyResult<(Bound<'py, PyArray2<f32>>, Bound<'py, PyArray1<f32>>, (u32, u32))> {
+        let cfg = decode_config(self.inner.spec().decode.clone(), None, options)?;
+        let (segs, size) = py
+            .detach(|| {
+                let img = infer::open_image(&path)?;
+                let size = (img.width(), img.height());
+                self.inner.detect_with(&img, &cfg).map(|s| (s, size))
+            })
+            .map_err(to_py)?;
+        let (l, s) = segments_to_numpy(py, &segs);
+        Ok((l, s, size))
+    }
+
+    /// detect_array(image, options=None) -> (lines, scores)
+    #[pyo3(signature = (image, options=None))]
+    fn detect_array<'py>(&self, py: Python<'py>, image: &Bound<'py, PyAny>, options: Option<&Bound<'py, PyDict>>) -> PyResult<Lines<'py>> {
+        let cfg = decode_config(self.inner.spec().decode.clone(), None, options)?;
+        let img = array_to_image(image)?;
+        let segs = py.detach(|| self.inner.detect_with(&img, &cfg)).map_err(to_py)?;
+        Ok(segments_to_numpy(py, &segs))
+    }
+
+    /// run_array(image) -> dict of the model's raw outputs (numpy arrays).
+    fn run_array<'py>(&self, py: Python<'py>, image: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyDict>> {
+        let img = array_to_image(image)?;
+        let outputs = py.detach(|| self.inner.run(&img)).map_err(to_py)?;
+        let d = PyDict::new(py);
+        for (k, v) in outputs {
+            d.set_item(k, v.into_pyarray(py))?;
+        }
+        Ok(d)
+    }
+}
+
+/// The compiled core of tplsd.
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    let py = m.py();
+    m.add_function(wrap_pyfunction!(decode, m)?)?;
+    m.add_function(wrap_pyfunction!(decode_batch, m)?)?;
+    m.add_function(wrap_pyfunction!(peaks, m)?)?;
+    m.add_function(wrap_pyfunction!(init_runtime, m)?)?;
+    m.add_function(wrap_pyfunction!(spec_json, m)?)?;
+    m.add_class::<Detector>()?;
+    for (name, e) in [
+        ("TplsdError", py.get_type::<TplsdError>()),
+        ("ShapeError", py.get_type::<ShapeError>()),
+        ("InvalidValueError", py.get_type::<InvalidValueError>()),
+        ("NonFiniteError", py.get_type::<NonFiniteError>()),
+        ("TplsdIOError", py.get_type::<TplsdIOError>()),
+        ("ImageError", py.get_type::<ImageError>()),
+        ("FormatError", py.get_type::<FormatError>()),
+        ("RuntimeLoadError", py.get_type::<RuntimeLoadError>()),
+        ("ModelError", py.get_type::<ModelError>()),
+    ] {
+        m.add(name, e)?;
+    }
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

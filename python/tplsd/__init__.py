@@ -1,0 +1,41 @@
+"""tplsd: line segment detection with TP-LSD tri-points.
+
+>>> import tplsd
+>>> result = tplsd.detect("photo.jpg", model="model.onnx")   # doctest: +SKIP
+>>> result.lines, result.scores                              # doctest: +SKIP
+"""
+
+from ._core import (
+    FormatError,
+    ImageError,
+    InvalidValueError,
+    ModelError,
+    NonFiniteError,
+    RuntimeLoadError,
+    ShapeError,
+    TplsdError,
+    TplsdIOError,
+    __version__,
+)
+from .decoding import decode, decode_batch, peaks
+from .detector import Detection, Detector, default_model_path, detect
+
+__all__ = [
+    "Detection",
+    "Detector",
+    "FormatError",
+    "ImageError",
+    "InvalidValueError",
+    "ModelError",
+    "NonFiniteError",
+    "RuntimeLoadError",
+    "ShapeError",
+    "TplsdError",
+    "TplsdIOError",
+    "__version__",
+    "decode",
+    "decode_batch",
+    "default_model_path",
+    "detect",
+    "peaks",
+]

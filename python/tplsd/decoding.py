@@ -1,0 +1,111 @@
+"""Decoding tri-point maps into line segments with the Rust decoder.
+
+Coordinates: origin at the image's top-left corner, x right, y down; a map pixel at row ``r``,
+column ``c`` has map coordinate ``(c, r)``, and image coordinates are map coordinates times
+``scale``. See the README for the full convention.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from . import _core
+
+Scale = Union[float, Tuple[float, float]]
+
+
+def _f32(a: np.ndarray, name: str) -> np.ndarray:
+    a = np.asarray(a)
+    if a.dtype != np.float32:
+        if not np.issubdtype(a.dtype, np.number):
+            raise _core.InvalidValueError(f"{name} map has dtype {a.dtype}; expected a numeric array")
+        a = a.astype(np.float32)
+    return a
+
+
+def _options(**kw) -> dict:
+    return {k: v for k, v in kw.items() if v is not None}
+
+
+def decode(
+    root: np.ndarray,
+    disp: np.ndarray,
+    line: Optional[np.ndarray] = None,
+    *,
+    spec: Optional[str] = None,
+    alpha: Optional[float] = None,
+    logits: Optional[bool] = None,
+    nms_kernel: Optional[int] = None,
+    threshold: Optional[float] = None,
+    top_k: Optional[int] = None,
+    min_length: Optional[float] = None,
+    scale: Optional[Scale] = None,
+    clip: Optional[bool] = None,
+    canonical_order: Optional[bool] = None,
+) -> Tuple[np.ndarray, np.ndarray]:
+    """Decode one image's maps into ``(lines, scores)``: lines ``(N, 4)`` as ``x1, y1, x2, y2``,
+    scores ``(N,)``, best first.
+
+    ``root`` and ``line`` are ``(H, W)`` (or with unit batch/channel axes, NCHW or NHWC); ``disp``
+    is ``(4, H, W)`` or ``(H, W, 4)`` (optionally with a batch axis of 1). Float32 arrays are read
+    without a copy. ``spec`` picks the family defaults (``"tplsd"``, the default, or ``"mlsd"``);
+    any other keyword overrides one setting:
+
+    - ``alpha`` PFM exponent, score = root * line**alpha (tplsd 0.5, mlsd 0; 0 disables)
+    - ``logits`` apply the sigmoid to root and line maps first (False)
+    - ``nms_kernel`` odd max-pool NMS window (tplsd 5, mlsd 3)
+    - ``threshold`` keep peaks with score > threshold (tplsd 0.25, mlsd 0.1)
+    - ``top_k`` keep at most this many peaks, before the length filter (tplsd None, mlsd 200)
+    - ``min_length`` drop segments not longer than this, in map pixels (tplsd 0 = off, mlsd 20)
+    - ``scale`` map-to-image scale, a number or ``(sx, sy)`` (1)
+    - ``clip`` clip segments to ``[0, W*sx] x [0, H*sy]`` (True)
+    - ``canonical_order`` start = left-most endpoint, the upper one if vertical (True)
+
+    >>> import numpy as np, tplsd
+    >>> root = np.zeros((8, 8), np.float32); root[4, 3] = 0.9
+    >>> disp = np.zeros((4, 8, 8), np.float32); disp[0, 4, 3] = -2; disp[2, 4, 3] = 2
+    >>> lines, scores = tplsd.decode(root, disp, scale=2.0)
+    >>> lines.tolist(), scores.tolist()
+    ([[2.0, 8.0, 10.0, 8.0]], [0.8999999761581543])
+    """
+    opts = _options(alpha=alpha, logits=logits, nms_kernel=nms_kernel, threshold=threshold, top_k=top_k,
+                    min_length=min_length, scale=scale, clip=clip, canonical_order=canonical_order)
+    line = None if line is None else _f32(line, "line")
+    return _core.decode(_f32(root, "root"), _f32(disp, "displacement"), line, spec, opts)
+
+
+def peaks(
+    root: np.ndarray,
+    disp: np.ndarray,
+    line: Optional[np.ndarray] = None,
+    *,
+    spec: Optional[str] = None,
+    alpha: Optional[float] = None,
+    logits: Optional[bool] = None,
+    nms_kernel: Optional[int] = None,
+    threshold: Optional[float] = None,
+    top_k: Optional[int] = None,
+) -> Tuple[np.ndarray, np.ndarray]:
+    """The root points that :func:`decode` turns into segments: ``(rows_cols (N, 2) int64,
+    scores (N,))``, best first (ties: lower row-major index first). Same options as
+    :func:`decode`."""
+    opts = _options(alpha=alpha, logits=logits, nms_kernel=nms_kernel, threshold=threshold, top_k=top_k)
+    line = None if line is None else _f32(line, "line")
+    return _core.peaks(_f32(root, "root"), _f32(disp, "displacement"), line, spec, opts)
+
+
+def decode_batch(
+    roots: np.ndarray,
+    disps: np.ndarray,
+    lines: Optional[np.ndarray] = None,
+    *,
+    spec: Optional[str] = None,
+    **options,
+) -> Sequence[Tuple[np.ndarray, np.ndarray]]:
+    """Decode a batch in parallel: ``roots`` ``(N, ...)``, ``disps`` ``(N, ...)``, ``lines``
+    ``(N, ...)``, each item laid out as :func:`decode` accepts. Returns one ``(lines, scores)`` per
+    image. ``options`` are :func:`decode`'s keywords; an unknown one raises ``InvalidValueError``."""
+    lines = None if lines is None else _f32(lines, "line")
+    return _core.decode_batch(_f32(roots, "root"), _f32(disps, "displacement"), lines, spec, _options(**options))

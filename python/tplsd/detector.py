@@ -1,0 +1,184 @@
+"""Running a line detector on images: :class:`Detector`, :func:`detect` and :class:`Detection`."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Optional, Union
+
+import numpy as np
+
+from . import _core, _runtime
+
+ImageLike = Union[str, os.PathLike, np.ndarray, Any]  # Any: a PIL image
+
+
+@dataclass
+class Detection:
+    """The segments found in one image, in image pixels, best first."""
+
+    lines: np.ndarray
+    """``(N, 4)`` float32: ``x1, y1, x2, y2``."""
+    scores: np.ndarray
+    """``(N,)`` float32 confidences."""
+    width: int
+    height: int
+    filename: Optional[str] = None
+    image: Any = field(default=None, repr=False)
+    """The input image (array or PIL image) when one was given, for :meth:`draw`."""
+
+    @property
+    def points(self) -> np.ndarray:
+        """``(N, 2, 2)``: ``[[x1, y1], [x2, y2]]`` per segment."""
+        return self.lines.reshape(-1, 2, 2)
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+    def to_dict(self) -> Dict[str, Any]:
+        """The record ``tplsd detect --json`` writes and ``tplsd eval`` reads."""
+        return {
+            "filename": self.filename,
+            "width": self.width,
+            "height": self.height,
+            "lines": self.lines.astype(float).round(3).tolist(),
+            "scores": self.scores.astype(float).round(6).tolist(),
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict())
+
+    def draw(self, image: ImageLike = None, width: int = 2, color=(255, 64, 0)):
+        """An overlay of the segments on ``image`` (default: the detected image) as a PIL image."""
+        from PIL import Image, ImageDraw
+
+        src = image if image is not None else self.image
+        if src is None and self.filename is not None:
+            src = self.filename
+        if src is None:
+            raise _core.InvalidValueError("draw() needs the image: pass it, or detect from a path")
+        im = _to_pil(src).convert("RGB")
+        canvas = ImageDraw.Draw(im)
+        for x1, y1, x2, y2 in self.lines.tolist():
+            canvas.line([(x1, y1), (x2, y2)], fill=tuple(color), width=width)
+        r = max(width, 2)
+        for x, y in self.points.reshape(-1, 2).tolist():
+            canvas.ellipse([x - r, y - r, x + r, y + r], fill=(0, 160, 255))
+        return im
+
+
+def _to_pil(src: ImageLike):
+    from PIL import Image
+
+    if isinstance(src, (str, os.PathLike)):
+        return Image.open(src)
+    if isinstance(src, np.ndarray):
+        a = src
+        if a.dtype != np.uint8:
+            a = (np.clip(a.astype(np.float32), 0, 1) * 255).astype(np.uint8) if a.dtype.kind == "f" else (a >> 8).astype(np.uint8)
+        return Image.fromarray(a[..., :3] if a.ndim == 3 and a.shape[2] >= 3 else a.squeeze())
+    return src
+
+
+def _as_array(image: Any) -> np.ndarray:
+    """A numpy image for the Rust core: uint8, uint16 or float32 (0..1), (H, W) or (H, W, C)."""
+    if isinstance(image, np.ndarray):
+        a = image
+    elif hasattr(image, "mode") and hasattr(image, "size"):  # PIL
+        if image.mode not in ("L", "LA", "RGB", "RGBA", "I;16"):
+            image = image.convert("RGBA" if "A" in image.mode or "transparency" in image.info else "RGB")
+        a = np.asarray(image)
+    else:
+        raise _core.InvalidValueError(f"cannot read an image from {type(image).__name__}; give a path, a numpy array or a PIL image")
+    if a.dtype == np.float64 or a.dtype == np.float16:
+        a = a.astype(np.float32)
+    if a.dtype not in (np.uint8, np.uint16, np.float32):
+        raise _core.InvalidValueError(f"image array has dtype {a.dtype}; expected uint8, uint16 or float (0..1)")
+    return a
+
+
+class Detector:
+    """A line segment detector around an ONNX model.
+
+    ``model`` is a path to an ``.onnx`` file (or its bytes). ``spec`` says how to run it: a preset
+    (``"tplsd"``, ``"mlsd"``) or a JSON file; by default the spec stored in the model's metadata by
+    ``tplsd export``. ``provider`` is ``"cpu"`` or ``"cuda[:N]"``; ``threads`` the ONNX Runtime
+    intra-op threads (0: its default). Decoder settings given here (``threshold``, ``top_k``,
+    ``min_length``, ...) replace the spec's defaults for every call.
+
+    >>> det = tplsd.Detector("mlsd_tiny_512_maps.onnx", spec="mlsd")   # doctest: +SKIP
+    >>> det("photo.jpg").lines.shape                                     # doctest: +SKIP
+    (87, 4)
+    """
+
+    def __init__(self, model: Union[str, os.PathLike, bytes], spec: Optional[str] = None, *,
+                 provider: str = "cpu", threads: int = 0, **options):
+        _runtime.ensure()
+        if isinstance(model, (bytes, bytearray)):
+            self._det = _core.Detector(model_bytes=bytes(model), spec=spec, provider=provider, threads=threads)
+        else:
+            self._det = _core.Detector(model_path=os.fspath(model), spec=spec, provider=provider, threads=threads)
+        self.options = {k: v for k, v in options.items() if v is not None}
+
+    @property
+    def spec(self) -> Dict[str, Any]:
+        """The model spec in use (input size, normalisation, outputs, decoder defaults)."""
+        return json.loads(self._det.spec_json)
+
+    @property
+    def input_size(self):
+        """``(height, width)`` images are resized to."""
+        return self._det.input_size
+
+    def __call__(self, image: ImageLike, **options) -> Detection:
+        return self.detect(image, **options)
+
+    def detect(self, image: ImageLike, **options) -> Detection:
+        """Detect the segments of one image: a path, a numpy array ``(H, W)`` / ``(H, W, 3|4)``
+        (uint8, uint16 or float in 0..1) or a PIL image. ``options`` override decoder settings."""
+        opts = {**self.options, **{k: v for k, v in options.items() if v is not None}}
+        if isinstance(image, (str, os.PathLike)):
+            lines, scores, (w, h) = self._det.detect_path(os.fspath(image), opts)
+            return Detection(lines, scores, w, h, filename=os.fspath(image))
+        a = _as_array(image)
+        lines, scores = self._det.detect_array(a, opts)
+        return Detection(lines, scores, a.shape[1], a.shape[0], image=image)
+
+    def run(self, image: ImageLike) -> Dict[str, np.ndarray]:
+        """The model's raw outputs for one image, by output name (after Rust preprocessing)."""
+        if isinstance(image, (str, os.PathLike)):
+            from PIL import Image
+
+            image = Image.open(image)
+        return self._det.run_array(_as_array(image))
+
+
+def default_model_path() -> Optional[Path]:
+    """The model shipped inside the package, if this build has one."""
+    p = Path(__file__).with_name("models") / "default.onnx"
+    return p if p.is_file() else None
+
+
+_cache: Dict[Any, Detector] = {}
+
+
+def detect(image: ImageLike, model: Union[str, os.PathLike, None] = None, *, spec: Optional[str] = None,
+           **options) -> Detection:
+    """Detect line segments in one image with ``model`` (default: the packaged model).
+
+    Detectors are cached per ``(model, spec)``; ``options`` are decoder settings such as
+    ``threshold``. See :class:`Detector` for the arguments.
+    """
+    if model is None:
+        model = default_model_path()
+        if model is None:
+            raise _core.ModelError(
+                "this build of tplsd ships no default model yet; pass model=PATH.onnx "
+                "(and spec='mlsd' or 'tplsd' if the model has no tplsd_spec metadata)"
+            )
+    key = (os.fspath(model), spec)
+    if key not in _cache:
+        _cache[key] = Detector(model, spec)
+    return _cache[key].detect(image, **options)
