@@ -1,0 +1,87 @@
+"""Plain reference implementations that the fast code is checked against. Written for clarity,
+not speed: numpy (and PyTorch's max_pool2d where installed), loops where a loop is clearer."""
+
+import numpy as np
+
+
+def sigmoid(x):
+    return (1.0 / (1.0 + np.exp(-x.astype(np.float32)))).astype(np.float32)
+
+
+def nms_keep(score: np.ndarray, k: int) -> np.ndarray:
+    """Max-pool NMS with -inf padding (PyTorch max_pool2d semantics): keep == pooled."""
+    r = k // 2
+    h, w = score.shape
+    padded = np.full((h + 2 * r, w + 2 * r), -np.inf, dtype=np.float32)
+    padded[r:r + h, r:r + w] = score
+    pooled = np.full_like(score, -np.inf)
+    for dy in range(k):
+        for dx in range(k):
+            pooled = np.maximum(pooled, padded[dy:dy + h, dx:dx + w])
+    return score == pooled
+
+
+def nms_keep_torch(score: np.ndarray, k: int) -> np.ndarray:
+    import torch
+    import torch.nn.functional as F
+
+    t = torch.from_numpy(score)[None, None]
+    pooled = F.max_pool2d(t, k, stride=1, padding=k // 2)
+    return (pooled == t)[0, 0].numpy()
+
+
+def clip_segment(x1, y1, x2, y2, w, h):
+    """Liang-Barsky clipping to [0, w] x [0, h], in float32 like the Rust code."""
+    f = np.float32
+    x1, y1, x2, y2, w, h = map(f, (x1, y1, x2, y2, w, h))
+    dx, dy = f(x2 - x1), f(y2 - y1)
+    t0, t1 = f(0), f(1)
+    for p, q in ((-dx, x1), (dx, f(w - x1)), (-dy, y1), (dy, f(h - y1))):
+        if p == 0:
+            if q < 0:
+                return None
+        else:
+            t = f(q / p)
+            if p < 0:
+                t0 = max(t0, t)
+            else:
+                t1 = min(t1, t)
+    if t0 > t1:
+        return None
+    s = (f(x1 + dx * t0), f(y1 + dy * t0)) if t0 > 0 else (x1, y1)
+    e = (f(x1 + dx * t1), f(y1 + dy * t1)) if t1 < 1 else (x2, y2)
+    return [s[0], s[1], e[0], e[1]]
+
+
+def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold=0.25, top_k=None,
+           min_length=0.0, scale=(1.0, 1.0), clip=True, canonical=True, nms=nms_keep):
+    """TP-LSD / M-LSD decoding, step by step."""
+    root = root.astype(np.float32)
+    f = sigmoid if logits else (lambda a: a.astype(np.float32))
+    score = f(root)
+    if line is not None and alpha != 0:
+        score = (score * np.power(f(line), np.float32(alpha))).astype(np.float32)
+    keep = nms(score, k) & (score > threshold)
+    h, w = score.shape
+    flat = score.ravel()
+    idx = np.flatnonzero(keep.ravel())
+    order = np.lexsort((idx, -flat[idx]))  # descending score, then ascending index
+    idx = idx[order]
+    if top_k is not None:
+        idx = idx[:top_k]
+    lines, scores = [], []
+    sx, sy = np.float32(scale[0]), np.float32(scale[1])
+    for i in idx:
+        r, c = divmod(int(i), w)
+        d = disp_chw[:, r, c].astype(np.float32)
+        if min_length > 0 and np.sqrt((d[0] - d[2]) ** 2 + (d[1] - d[3]) ** 2) <= min_length:
+            continue
+        x, y = np.float32(c), np.float32(r)
+        seg = [(x + d[0]) * sx, (y + d[1]) * sy, (x + d[2]) * sx, (y + d[3]) * sy]
+        if clip:
+            seg = clip_segment(*seg, np.float32(w) * sx, np.float32(h) * sy) or seg
+        if canonical and (seg[2] < seg[0] or (seg[2] == seg[0] and seg[3] < seg[1])):
+            seg = [seg[2], seg[3], seg[0], seg[1]]
+        lines.append(seg)
+        scores.append(flat[i])
+    return np.array(lines, np.float32).reshape(-1, 4), np.array(scores, np.float32)

@@ -1,0 +1,174 @@
+"""Detector and CLI on the real M-LSD tiny model and the 49 Wireframe images in ../shared."""
+
+import json
+import threading
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import tplsd
+from tplsd.cli import main as cli
+
+
+def images(wireframe):
+    return sorted((wireframe / "images").glob("*.png"))
+
+
+def test_peaks_equal_the_models_own_decoding(mlsd512, mlsd_dir, wireframe, tmp_path):
+    spec = dict(mlsd512.spec, root_output="Identity_1", disp_output="Identity_2")
+    (tmp_path / "decoded.json").write_text(json.dumps(spec))
+    decoded = tplsd.Detector(mlsd_dir / "mlsd_tiny_512_decoded.onnx", spec=str(tmp_path / "decoded.json"))
+    paths = images(wireframe)
+    assert len(paths) == 49
+    for path in paths:
+        maps, baked = mlsd512.run(path), decoded.run(path)
+        rc, scores = tplsd.peaks(maps["scores"], maps["offsets"], spec="mlsd", threshold=-np.inf)
+        np.testing.assert_array_equal(rc, baked["Identity"][0].astype(np.int64), err_msg=path.name)
+        np.testing.assert_array_equal(scores, baked["Identity_1"][0], err_msg=path.name)
+
+
+def _edge_strength(gray, lines):
+    """Mean gradient magnitude sampled along the segments."""
+    gy, gx = np.gradient(gray.astype(np.float32))
+    mag = np.hypot(gx, gy)
+    # The strongest response within one pixel of the line (edges sit between pixels).
+    mag = np.maximum.reduce([np.roll(mag, (dy, dx), (0, 1)) for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+    vals = []
+    for x1, y1, x2, y2 in lines:
+        n = int(max(abs(x2 - x1), abs(y2 - y1))) + 1
+        xs = np.clip(np.round(np.linspace(x1, x2, n)).astype(int), 0, gray.shape[1] - 1)
+        ys = np.clip(np.round(np.linspace(y1, y2, n)).astype(int), 0, gray.shape[0] - 1)
+        vals.append(mag[ys, xs].mean())
+    return float(np.mean(vals)), float(mag.mean())
+
+
+def test_segments_lie_on_image_edges(mlsd512, wireframe):
+    ratios = []
+    for path in images(wireframe)[:10]:
+        r = mlsd512(path)
+        assert len(r) > 10
+        gray = np.asarray(Image.open(path).convert("L"))
+        on, overall = _edge_strength(gray, r.lines)
+        ratios.append(on / overall)
+    assert min(ratios) > 1.5, ratios
+
+
+def test_inputs_path_array_pil_agree(mlsd512, wireframe):
+    path = images(wireframe)[0]
+    by_path = mlsd512(path)
+    pil = Image.open(path).convert("RGB")
+    arr = np.asarray(pil)
+    for other in (mlsd512(arr), mlsd512(pil), mlsd512(arr.astype(np.float32) / 255), mlsd512(np.dstack([arr, np.full(arr.shape[:2], 255, np.uint8)]))):
+        np.testing.assert_allclose(other.lines, by_path.lines, atol=1e-3)
+    assert (by_path.width, by_path.height) == pil.size
+    gray = mlsd512(np.asarray(pil.convert("L")))
+    assert len(gray) > 10
+    rec = by_path.to_dict()
+    assert set(rec) == {"filename", "width", "height", "lines", "scores"} and len(rec["lines"]) == len(by_path)
+    assert by_path.points.shape == (len(by_path), 2, 2)
+    overlay = by_path.draw()
+    assert overlay.size == pil.size
+    assert np.any(np.asarray(overlay) != arr)
+
+
+def test_detect_function_and_options(mlsd_dir, wireframe):
+    path = images(wireframe)[1]
+    model = mlsd_dir / "mlsd_tiny_320_maps.onnx"
+    r = tplsd.detect(path, model=model, spec="mlsd")
+    assert 0 < len(r) <= 200 and np.all(np.diff(r.scores) <= 0)
+    few = tplsd.detect(path, model=model, spec="mlsd", top_k=5)
+    assert len(few) <= 5
+    strict = tplsd.detect(path, model=model, spec="mlsd", threshold=0.5)
+    assert np.all(strict.scores > 0.5)
+    assert np.all((r.lines[:, [0, 2]] >= 0) & (r.lines[:, [0, 2]] <= r.width))
+    assert np.all((r.lines[:, [1, 3]] >= 0) & (r.lines[:, [1, 3]] <= r.height))
+
+
+def test_tiny_and_huge_images(mlsd512):
+    assert len(mlsd512(np.zeros((1, 1, 3), np.uint8))) == 0
+    big = np.full((6000, 6000), 200, np.uint8)
+    big[1500:4500, 1500:4500] = 40  # a dark square: four edges
+    r = mlsd512(big)
+    assert len(r) >= 4
+    # Every segment runs along one of the square's sides (within 2% of the image).
+    def along_a_side(x1, y1, x2, y2):
+        return any(abs(x1 - v) < 120 and abs(x2 - v) < 120 or abs(y1 - v) < 120 and abs(y2 - v) < 120 for v in (1500, 4500))
+
+    assert all(along_a_side(*seg) for seg in r.lines.tolist()), r.lines
+
+
+def test_errors_name_the_problem(mlsd512, mlsd_dir, tmp_path):
+    bad = tmp_path / "corrupt.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n not really")
+    with pytest.raises(tplsd.ImageError, match="corrupt.png"):
+        mlsd512(bad)
+    with pytest.raises(tplsd.TplsdIOError, match="missing.png"):
+        mlsd512(tmp_path / "missing.png")
+    with pytest.raises(tplsd.ShapeError, match=r"\[4, 5, 6, 7\]"):
+        mlsd512(np.zeros((4, 5, 6, 7), np.uint8))
+    with pytest.raises(tplsd.ShapeError, match="at least one pixel"):
+        mlsd512(np.zeros((0, 5), np.uint8))
+    with pytest.raises(tplsd.InvalidValueError, match="int32"):
+        mlsd512(np.zeros((5, 5), np.int32))
+    with pytest.raises(tplsd.ModelError, match="tplsd_spec"):
+        tplsd.Detector(mlsd_dir / "mlsd_tiny_512_maps.onnx")
+    with pytest.raises(tplsd.TplsdIOError, match="nope.onnx"):
+        tplsd.Detector(tmp_path / "nope.onnx", spec="mlsd")
+    with pytest.raises(tplsd.InvalidValueError, match="provider"):
+        tplsd.Detector(mlsd_dir / "mlsd_tiny_512_maps.onnx", spec="mlsd", provider="tpu")
+    with pytest.raises(tplsd.RuntimeLoadError, match="CUDA|cuda"):
+        tplsd.Detector(mlsd_dir / "mlsd_tiny_512_maps.onnx", spec="mlsd", provider="cuda")
+    (tmp_path / "spec.json").write_text('{"family": "x"}')
+    with pytest.raises(tplsd.FormatError, match="spec.json"):
+        tplsd.Detector(mlsd_dir / "mlsd_tiny_512_maps.onnx", spec=str(tmp_path / "spec.json"))
+
+
+def test_model_from_bytes(mlsd_dir, wireframe):
+    det = tplsd.Detector((mlsd_dir / "mlsd_tiny_320_maps.onnx").read_bytes(), spec="mlsd")
+    assert det.input_size == (320, 320)
+    assert len(det(images(wireframe)[0])) > 10
+
+
+def test_two_threads_detect_concurrently(mlsd_dir, wireframe):
+    """Two detectors in two threads: both run, and Python keeps running meanwhile (GIL released)."""
+    dets = [tplsd.Detector(mlsd_dir / "mlsd_tiny_512_maps.onnx", spec="mlsd", threads=1) for _ in range(2)]
+    paths = images(wireframe)[:4]
+    results, done = {}, threading.Event()
+
+    def work(i):
+        results[i] = [len(dets[i](p)) for p in paths]
+
+    ts = [threading.Thread(target=work, args=(i,)) for i in range(2)]
+    for t in ts:
+        t.start()
+    ticks = 0
+    while any(t.is_alive() for t in ts):
+        ticks += 1
+    assert results[0] == results[1] and all(n > 0 for n in results[0])
+    assert ticks > 10_000, ticks
+
+
+def test_cli_detect_reports_bad_images_and_keeps_going(mlsd_dir, wireframe, tmp_path, capsys):
+    src = tmp_path / "imgs"
+    src.mkdir()
+    for p in images(wireframe)[:2]:
+        (src / p.name).write_bytes(p.read_bytes())
+    (src / "broken.jpg").write_bytes(b"not a jpeg")
+    out, draw = tmp_path / "pred.json", tmp_path / "overlays"
+    rc = cli(["detect", str(src), "--model", str(mlsd_dir / "mlsd_tiny_512_maps.onnx"), "--spec", "mlsd",
+              "--json", str(out), "--draw", str(draw)])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert "broken.jpg" in err
+    records = json.loads(out.read_text())
+    assert [r["filename"] for r in records] == [p.name for p in images(wireframe)[:2]]
+    assert all(len(r["lines"]) == len(r["scores"]) > 10 for r in records)
+    assert sorted(f.name for f in draw.iterdir()) == sorted(p.stem + ".png" for p in images(wireframe)[:2])
+
+
+def test_cli_without_model_says_what_to_do(tmp_path, capsys, wireframe):
+    if tplsd.default_model_path() is not None:
+        pytest.skip("this build ships a default model")
+    assert cli(["detect", str(images(wireframe)[0])]) == 2
+    assert "--model" in capsys.readouterr().err
