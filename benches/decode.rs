@@ -1,1 +1,46 @@
-fn main(){}
+//! Decoding speed: one image at 256, 320 and 512 map sizes, and a batch of 64 with rayon.
+//! Maps mimic a model's output: mostly near zero, with a few thousand local peaks.
+
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use ndarray::{Array2, Array3};
+use std::hint::black_box;
+use tplsd_core::{DecodeConfig, Maps, decode, decode_batch};
+
+/// Deterministic pseudo-random maps (xorshift), skewed towards zero like a sigmoid heatmap.
+fn maps(n: usize, seed: u64) -> (Array2<f32>, Array2<f32>, Array3<f32>) {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let mut next = move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        (s >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let root = Array2::from_shape_simple_fn((n, n), || next().powi(6));
+    let line = Array2::from_shape_simple_fn((n, n), &mut next);
+    let disp = Array3::from_shape_simple_fn((4, n, n), || next() * 40.0 - 20.0);
+    (root, line, disp)
+}
+
+fn bench(c: &mut Criterion) {
+    let cfg = DecodeConfig::tplsd();
+    let mut g = c.benchmark_group("decode");
+    for n in [256, 320, 512] {
+        let (root, line, disp) = maps(n, n as u64);
+        let m = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
+        g.throughput(Throughput::Elements(1));
+        g.bench_with_input(BenchmarkId::new("single", n), &m, |b, m| b.iter(|| decode(black_box(m), &cfg).unwrap()));
+    }
+    for n in [256, 320, 512] {
+        let data: Vec<_> = (0..64).map(|i| maps(n, i)).collect();
+        let batch: Vec<Maps> =
+            data.iter().map(|(r, l, d)| Maps::new(r.view(), d.view(), Some(l.view())).unwrap()).collect();
+        g.throughput(Throughput::Elements(64));
+        g.bench_with_input(BenchmarkId::new("batch64", n), &batch, |b, batch| {
+            b.iter(|| decode_batch(black_box(batch), &cfg).unwrap())
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -64,11 +64,11 @@ def decode(
     - ``canonical_order`` start = left-most endpoint, the upper one if vertical (True)
 
     >>> import numpy as np, tplsd
-    >>> root = np.zeros((8, 8), np.float32); root[4, 3] = 0.9
+    >>> root = np.zeros((8, 8), np.float32); root[4, 3] = 0.75
     >>> disp = np.zeros((4, 8, 8), np.float32); disp[0, 4, 3] = -2; disp[2, 4, 3] = 2
     >>> lines, scores = tplsd.decode(root, disp, scale=2.0)
     >>> lines.tolist(), scores.tolist()
-    ([[2.0, 8.0, 10.0, 8.0]], [0.8999999761581543])
+    ([[2.0, 8.0, 10.0, 8.0]], [0.75])
     """
     opts = _options(alpha=alpha, logits=logits, nms_kernel=nms_kernel, threshold=threshold, top_k=top_k,
                     min_length=min_length, scale=scale, clip=clip, canonical_order=canonical_order)

@@ -10,3 +10,8 @@ pub use decode::{DecodeConfig, Maps, Peak, decode, decode_batch, peaks};
 pub use error::{Error, Result};
 pub use infer::{Detector, ModelSpec};
 pub use segment::Segment;
+
+/// The repository README's Rust examples, compiled and run as doctests.
+#[cfg(doctest)]
+#[doc = include_str!("../../../README.md")]
+struct RepositoryReadme;

@@ -8,17 +8,22 @@ use tplsd_core::{DecodeConfig, Maps, peaks};
 
 #[test]
 fn peaks_and_segments_match_the_models_own_decoding() {
-    let Some(shared) = common::shared() else { return };
+    let Some(shared) = common::shared() else {
+        return;
+    };
     if !common::init_ort() {
         return;
     }
     let models = shared.join("models/mlsd");
     let maps_model = Detector::builder(models.join("mlsd_tiny_512_maps.onnx")).spec(ModelSpec::mlsd()).build().unwrap();
     // The decoded graph has other outputs: Identity (200 peaks, (y, x)), Identity_1 (scores), Identity_2 (displacements).
-    let decoded_spec = ModelSpec { root_output: "Identity_1".into(), disp_output: "Identity_2".into(), ..ModelSpec::mlsd() };
-    let decoded_model = Detector::builder(models.join("mlsd_tiny_512_decoded.onnx")).spec(decoded_spec).build().unwrap();
+    let decoded_spec =
+        ModelSpec { root_output: "Identity_1".into(), disp_output: "Identity_2".into(), ..ModelSpec::mlsd() };
+    let decoded_model =
+        Detector::builder(models.join("mlsd_tiny_512_decoded.onnx")).spec(decoded_spec).build().unwrap();
 
-    let mut images: Vec<_> = std::fs::read_dir(shared.join("data/wireframe/images")).unwrap().map(|e| e.unwrap().path()).collect();
+    let mut images: Vec<_> =
+        std::fs::read_dir(shared.join("data/wireframe/images")).unwrap().map(|e| e.unwrap().path()).collect();
     images.sort();
     assert_eq!(images.len(), 49);
     let all_peaks = DecodeConfig { threshold: f32::NEG_INFINITY, min_length: 0.0, ..DecodeConfig::mlsd() };
@@ -46,7 +51,12 @@ fn peaks_and_segments_match_the_models_own_decoding() {
             let dist = ((d[0] - d[2]).powi(2) + (d[1] - d[3]).powi(2)).sqrt();
             if s > 0.1 && dist > 20.0 {
                 let (x, y) = (x as f32, y as f32);
-                expected.push([(x + d[0]) * 2.0 * (w / 512.0), (y + d[1]) * 2.0 * (h / 512.0), (x + d[2]) * 2.0 * (w / 512.0), (y + d[3]) * 2.0 * (h / 512.0)]);
+                expected.push([
+                    (x + d[0]) * 2.0 * (w / 512.0),
+                    (y + d[1]) * 2.0 * (h / 512.0),
+                    (x + d[2]) * 2.0 * (w / 512.0),
+                    (y + d[3]) * 2.0 * (h / 512.0),
+                ]);
             }
         }
         let cfg = DecodeConfig { clip: false, canonical_order: false, ..DecodeConfig::mlsd() };
@@ -64,7 +74,9 @@ fn peaks_and_segments_match_the_models_own_decoding() {
 
 #[test]
 fn model_without_spec_metadata_is_a_clear_error() {
-    let Some(shared) = common::shared() else { return };
+    let Some(shared) = common::shared() else {
+        return;
+    };
     if !common::init_ort() {
         return;
     }

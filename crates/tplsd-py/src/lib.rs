@@ -39,7 +39,11 @@ fn to_py(e: Error) -> PyErr {
 }
 
 /// Decoder settings from a preset name and a dict of overrides (keys as the `DecodeConfig` fields).
-fn decode_config(base: DecodeConfig, preset: Option<&str>, overrides: Option<&Bound<'_, PyDict>>) -> PyResult<DecodeConfig> {
+fn decode_config(
+    base: DecodeConfig,
+    preset: Option<&str>,
+    overrides: Option<&Bound<'_, PyDict>>,
+) -> PyResult<DecodeConfig> {
     let mut c = match preset {
         Some(p) => DecodeConfig::preset(p).map_err(to_py)?,
         None => base,
@@ -65,7 +69,9 @@ fn decode_config(base: DecodeConfig, preset: Option<&str>, overrides: Option<&Bo
                 }
                 "clip" => c.clip = v.extract()?,
                 "canonical_order" => c.canonical_order = v.extract()?,
-                other => return Err(InvalidValueError::new_err(format!("unknown decoder option {other:?}"))),
+                other => {
+                    return Err(InvalidValueError::new_err(format!("unknown decoder option {other:?}")));
+                }
             }
         }
     }
@@ -74,16 +80,23 @@ fn decode_config(base: DecodeConfig, preset: Option<&str>, overrides: Option<&Bo
 }
 
 fn segments_to_numpy<'py>(py: Python<'py>, segs: &[Segment]) -> (Bound<'py, PyArray2<f32>>, Bound<'py, PyArray1<f32>>) {
-    let lines = Array2::from_shape_fn((segs.len(), 4), |(i, k)| segs[i].to_array()[k]);
+    let flat: Vec<f32> = segs.iter().flat_map(|s| s.to_array()).collect();
+    let lines = Array2::from_shape_vec((segs.len(), 4), flat).expect("4 values per segment");
     let scores = Array1::from_iter(segs.iter().map(|s| s.score));
     (lines.into_pyarray(py), scores.into_pyarray(py))
 }
 
-fn maps<'a>(root: &'a ArrayViewD<'a, f32>, disp: &'a ArrayViewD<'a, f32>, line: Option<&'a ArrayViewD<'a, f32>>) -> PyResult<Maps<'a>> {
+fn maps<'a>(
+    root: &'a ArrayViewD<'a, f32>,
+    disp: &'a ArrayViewD<'a, f32>,
+    line: Option<&'a ArrayViewD<'a, f32>>,
+) -> PyResult<Maps<'a>> {
     Maps::from_dyn(root.view(), disp.view(), line.map(|l| l.view())).map_err(to_py)
 }
 
 type Lines<'py> = (Bound<'py, PyArray2<f32>>, Bound<'py, PyArray1<f32>>);
+type Points<'py> = (Bound<'py, PyArray2<i64>>, Bound<'py, PyArray1<f32>>);
+type LinesAndSize<'py> = (Bound<'py, PyArray2<f32>>, Bound<'py, PyArray1<f32>>, (u32, u32));
 
 /// decode(root, disp, line=None, preset=None, options=None) -> (lines (N, 4), scores (N,))
 #[pyfunction]
@@ -129,7 +142,8 @@ fn decode_batch<'py>(
     let per_image: Vec<Maps> = (0..n)
         .map(|i| {
             let ax = ndarray::Axis(0);
-            Maps::from_dyn(r.index_axis(ax, i), d.index_axis(ax, i), l.as_ref().map(|l| l.index_axis(ax, i))).map_err(to_py)
+            Maps::from_dyn(r.index_axis(ax, i), d.index_axis(ax, i), l.as_ref().map(|l| l.index_axis(ax, i)))
+                .map_err(to_py)
         })
         .collect::<PyResult<_>>()?;
     let out = py.detach(|| tplsd_core::decode_batch(&per_image, &cfg)).map_err(to_py)?;
@@ -146,7 +160,7 @@ fn peaks<'py>(
     line: Option<PyReadonlyArrayDyn<'py, f32>>,
     preset: Option<&str>,
     options: Option<&Bound<'py, PyDict>>,
-) -> PyResult<(Bound<'py, PyArray2<i64>>, Bound<'py, PyArray1<f32>>)> {
+) -> PyResult<Points<'py>> {
     let cfg = decode_config(DecodeConfig::tplsd(), preset, options)?;
     let (r, d, l) = (root.as_array(), disp.as_array(), line.as_ref().map(|l| l.as_array()));
     let m = maps(&r, &d, l.as_ref())?;
@@ -176,7 +190,11 @@ fn array_to_image(obj: &Bound<'_, PyAny>) -> PyResult<DynamicImage> {
         let c = match shape.len() {
             2 => 1,
             3 if (1..=4).contains(&shape[2]) => shape[2],
-            _ => return Err(ShapeError::new_err(format!("image array has shape {shape:?}; expected (H, W) or (H, W, C) with C in 1..4"))),
+            _ => {
+                return Err(ShapeError::new_err(format!(
+                    "image array has shape {shape:?}; expected (H, W) or (H, W, C) with C in 1..4"
+                )));
+            }
         };
         let (h, w) = (u32::try_from(shape[0]), u32::try_from(shape[1]));
         match (h, w) {
@@ -236,11 +254,20 @@ struct Detector {
 impl Detector {
     #[new]
     #[pyo3(signature = (model_path=None, model_bytes=None, spec=None, provider="cpu", threads=0))]
-    fn new(py: Python<'_>, model_path: Option<std::path::PathBuf>, model_bytes: Option<Vec<u8>>, spec: Option<&str>, provider: &str, threads: usize) -> PyResult<Self> {
+    fn new(
+        py: Python<'_>,
+        model_path: Option<std::path::PathBuf>,
+        model_bytes: Option<Vec<u8>>,
+        spec: Option<&str>,
+        provider: &str,
+        threads: usize,
+    ) -> PyResult<Self> {
         let mut b = match (model_path, model_bytes) {
             (Some(p), None) => CoreDetector::builder(p),
             (None, Some(bytes)) => CoreDetector::builder_from_bytes(bytes),
-            _ => return Err(InvalidValueError::new_err("give exactly one of model_path and model_bytes")),
+            _ => {
+                return Err(InvalidValueError::new_err("give exactly one of model_path and model_bytes"));
+            }
         };
         if let Some(s) = spec {
             b = b.spec(ModelSpec::from_name_or_file(s).map_err(to_py)?);
@@ -265,7 +292,12 @@ impl Detector {
 
     /// detect_path(path, options=None) -> (lines, scores, (width, height))
     #[pyo3(signature = (path, options=None))]
-    fn detect_path<'py>(&self, py: Python<'py>, path: std::path::PathBuf, options: Option<&Bound<'py, PyDict>>) -> PyResult<(Bound<'py, PyArray2<f32>>, Bound<'py, PyArray1<f32>>, (u32, u32))> {
+    fn detect_path<'py>(
+        &self,
+        py: Python<'py>,
+        path: std::path::PathBuf,
+        options: Option<&Bound<'py, PyDict>>,
+    ) -> PyResult<LinesAndSize<'py>> {
         let cfg = decode_config(self.inner.spec().decode.clone(), None, options)?;
         let (segs, size) = py
             .detach(|| {
@@ -280,7 +312,12 @@ impl Detector {
 
     /// detect_array(image, options=None) -> (lines, scores)
     #[pyo3(signature = (image, options=None))]
-    fn detect_array<'py>(&self, py: Python<'py>, image: &Bound<'py, PyAny>, options: Option<&Bound<'py, PyDict>>) -> PyResult<Lines<'py>> {
+    fn detect_array<'py>(
+        &self,
+        py: Python<'py>,
+        image: &Bound<'py, PyAny>,
+        options: Option<&Bound<'py, PyDict>>,
+    ) -> PyResult<Lines<'py>> {
         let cfg = decode_config(self.inner.spec().decode.clone(), None, options)?;
         let img = array_to_image(image)?;
         let segs = py.detach(|| self.inner.detect_with(&img, &cfg)).map_err(to_py)?;

@@ -84,11 +84,9 @@ impl std::str::FromStr for Provider {
         match s {
             "cpu" => Ok(Provider::Cpu),
             "cuda" => Ok(Provider::Cuda(0)),
-            s => s
-                .strip_prefix("cuda:")
-                .and_then(|n| n.parse().ok())
-                .map(Provider::Cuda)
-                .ok_or_else(|| Error::InvalidValue(format!("unknown execution provider {s:?}; expected cpu, cuda or cuda:N"))),
+            s => s.strip_prefix("cuda:").and_then(|n| n.parse().ok()).map(Provider::Cuda).ok_or_else(|| {
+                Error::InvalidValue(format!("unknown execution provider {s:?}; expected cpu, cuda or cuda:N"))
+            }),
         }
     }
 }
@@ -144,7 +142,10 @@ impl DetectorBuilder {
         let session = match &self.model {
             ModelSource::File(p) => {
                 if !p.is_file() {
-                    return Err(Error::io(p, std::io::Error::new(std::io::ErrorKind::NotFound, "model file not found")));
+                    return Err(Error::io(
+                        p,
+                        std::io::Error::new(std::io::ErrorKind::NotFound, "model file not found"),
+                    ));
                 }
                 b.commit_from_file(p)
             }
@@ -169,13 +170,19 @@ impl DetectorBuilder {
 }
 
 #[cfg(feature = "cuda")]
-fn register_cuda(b: ort::session::builder::SessionBuilder, device: i32) -> std::result::Result<ort::session::builder::SessionBuilder, String> {
+fn register_cuda(
+    b: ort::session::builder::SessionBuilder,
+    device: i32,
+) -> std::result::Result<ort::session::builder::SessionBuilder, String> {
     let ep = ort::ep::CUDA::default().with_device_id(device).build().error_on_failure();
     b.with_execution_providers([ep]).map_err(|e| e.to_string())
 }
 
 #[cfg(not(feature = "cuda"))]
-fn register_cuda(_: ort::session::builder::SessionBuilder, _: i32) -> std::result::Result<ort::session::builder::SessionBuilder, String> {
+fn register_cuda(
+    _: ort::session::builder::SessionBuilder,
+    _: i32,
+) -> std::result::Result<ort::session::builder::SessionBuilder, String> {
     Err("this build of tplsd-core has no CUDA support (cargo feature `cuda`)".into())
 }
 
@@ -206,7 +213,12 @@ pub type Outputs = HashMap<String, ArrayD<f32>>;
 impl Detector {
     /// A builder for the model file at `path`.
     pub fn builder(path: impl AsRef<Path>) -> DetectorBuilder {
-        DetectorBuilder { model: ModelSource::File(path.as_ref().to_path_buf()), spec: None, provider: Provider::Cpu, threads: 0 }
+        DetectorBuilder {
+            model: ModelSource::File(path.as_ref().to_path_buf()),
+            spec: None,
+            provider: Provider::Cpu,
+            threads: 0,
+        }
     }
 
     /// A builder for a model held in memory (an embedded model, say).
@@ -225,7 +237,10 @@ impl Detector {
         })?;
         let shape: Vec<i64> = input.dtype().tensor_shape().map(|s| s.iter().copied().collect()).unwrap_or_default();
         if shape.len() != 4 {
-            return Err(Error::Model(format!("{origin}: input {:?} has shape {shape:?}; expected 4 axes", input.name())));
+            return Err(Error::Model(format!(
+                "{origin}: input {:?} has shape {shape:?}; expected 4 axes",
+                input.name()
+            )));
         }
         let (hw, c) = match spec.layout {
             Layout::Nchw => ([shape[2], shape[3]], shape[1]),
@@ -241,17 +256,26 @@ impl Detector {
         let input_size = match spec.input_size {
             Some(s) => {
                 if hw.iter().zip(s).any(|(&m, s)| m >= 0 && m as usize != s) {
-                    return Err(Error::Model(format!("{origin}: spec input size {s:?} differs from the model's {hw:?}")));
+                    return Err(Error::Model(format!(
+                        "{origin}: spec input size {s:?} differs from the model's {hw:?}"
+                    )));
                 }
                 s
             }
             None if hw.iter().all(|&d| d > 0) => [hw[0] as usize, hw[1] as usize],
-            None => return Err(Error::Model(format!("{origin}: the input size is dynamic ({hw:?}); set input_size in the spec"))),
+            None => {
+                return Err(Error::Model(format!(
+                    "{origin}: the input size is dynamic ({hw:?}); set input_size in the spec"
+                )));
+            }
         };
         let outputs: Vec<String> = session.outputs().iter().map(|o| o.name().to_string()).collect();
-        for name in [Some(&spec.root_output), Some(&spec.disp_output), spec.line_output.as_ref()].into_iter().flatten() {
+        for name in [Some(&spec.root_output), Some(&spec.disp_output), spec.line_output.as_ref()].into_iter().flatten()
+        {
             if !outputs.contains(name) {
-                return Err(Error::Model(format!("{origin}: output {name:?} not found; the model's outputs are {outputs:?}")));
+                return Err(Error::Model(format!(
+                    "{origin}: output {name:?} not found; the model's outputs are {outputs:?}"
+                )));
             }
         }
         let input_name = input.name().to_string();
@@ -271,7 +295,11 @@ impl Detector {
     /// Runs preprocessing and the model; returns every output by name (integer outputs as f32).
     pub fn run(&self, image: &DynamicImage) -> Result<Outputs> {
         if image.width() == 0 || image.height() == 0 {
-            return Err(Error::Shape(format!("image is {}x{}; it needs at least one pixel", image.width(), image.height())));
+            return Err(Error::Shape(format!(
+                "image is {}x{}; it needs at least one pixel",
+                image.width(),
+                image.height()
+            )));
         }
         let tensor = preprocess::to_tensor(image, &self.spec, self.input_size);
         let input = Tensor::from_array(tensor)?;
@@ -296,11 +324,22 @@ impl Detector {
 
     /// Decodes this model's outputs for an image of `width x height` with `cfg`
     /// (its `scale` is replaced by image size / map size).
-    pub fn decode_outputs(&self, outputs: &Outputs, width: u32, height: u32, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
-        let get = |name: &str| outputs.get(name).ok_or_else(|| Error::Model(format!("output {name:?} missing from the run")));
+    pub fn decode_outputs(
+        &self,
+        outputs: &Outputs,
+        width: u32,
+        height: u32,
+        cfg: &DecodeConfig,
+    ) -> Result<Vec<Segment>> {
+        let get =
+            |name: &str| outputs.get(name).ok_or_else(|| Error::Model(format!("output {name:?} missing from the run")));
         let line = self.spec.line_output.as_deref().map(get).transpose()?;
-        let maps = Maps::from_dyn(get(&self.spec.root_output)?.view(), get(&self.spec.disp_output)?.view(), line.map(|l| l.view()))
-            .map_err(|e| Error::Model(e.to_string()))?;
+        let maps = Maps::from_dyn(
+            get(&self.spec.root_output)?.view(),
+            get(&self.spec.disp_output)?.view(),
+            line.map(|l| l.view()),
+        )
+        .map_err(|e| Error::Model(e.to_string()))?;
         let (mh, mw) = maps.dim();
         let cfg = DecodeConfig { scale: [width as f32 / mw as f32, height as f32 / mh as f32], ..cfg.clone() };
         decode::decode(&maps, &cfg)

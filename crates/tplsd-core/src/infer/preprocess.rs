@@ -48,7 +48,13 @@ fn area_taps(src: usize, dst: usize) -> Taps {
 
 /// Resamples an interleaved image with `ch` channels (the first three, or one replicated, are
 /// used) to `dw x dh` RGB, values mapped by `conv`. Output: HWC f32, 0..255.
-fn resample<T: Copy + Sync>(src: &[T], w: usize, h: usize, ch: usize, dw: usize, dh: usize, method: Resize, conv: impl Fn(T) -> f32 + Sync) -> Vec<f32> {
+fn resample<T: Copy>(
+    src: &[T],
+    [w, h, ch]: [usize; 3],
+    [dw, dh]: [usize; 2],
+    method: Resize,
+    conv: impl Fn(T) -> f32,
+) -> Vec<f32> {
     let taps = |s, d| match method {
         Resize::Bilinear => bilinear_taps(s, d),
         Resize::Area => area_taps(s, d),
@@ -88,19 +94,19 @@ fn resample<T: Copy + Sync>(src: &[T], w: usize, h: usize, ch: usize, dw: usize,
 pub fn resize_rgb(img: &DynamicImage, dw: usize, dh: usize, method: Resize) -> Vec<f32> {
     let (w, h) = (img.width() as usize, img.height() as usize);
     match img {
-        DynamicImage::ImageRgb8(b) => resample(b.as_raw(), w, h, 3, dw, dh, method, |v| v as f32),
-        DynamicImage::ImageRgba8(b) => resample(b.as_raw(), w, h, 4, dw, dh, method, |v| v as f32),
-        DynamicImage::ImageLuma8(b) => resample(b.as_raw(), w, h, 1, dw, dh, method, |v| v as f32),
-        DynamicImage::ImageLumaA8(b) => resample(b.as_raw(), w, h, 2, dw, dh, method, |v| v as f32),
-        DynamicImage::ImageRgb16(b) => resample(b.as_raw(), w, h, 3, dw, dh, method, |v| v as f32 / 257.0),
-        DynamicImage::ImageRgba16(b) => resample(b.as_raw(), w, h, 4, dw, dh, method, |v| v as f32 / 257.0),
-        DynamicImage::ImageLuma16(b) => resample(b.as_raw(), w, h, 1, dw, dh, method, |v| v as f32 / 257.0),
-        DynamicImage::ImageLumaA16(b) => resample(b.as_raw(), w, h, 2, dw, dh, method, |v| v as f32 / 257.0),
-        DynamicImage::ImageRgb32F(b) => resample(b.as_raw(), w, h, 3, dw, dh, method, |v| v * 255.0),
-        DynamicImage::ImageRgba32F(b) => resample(b.as_raw(), w, h, 4, dw, dh, method, |v| v * 255.0),
+        DynamicImage::ImageRgb8(b) => resample(b.as_raw(), [w, h, 3], [dw, dh], method, |v| v as f32),
+        DynamicImage::ImageRgba8(b) => resample(b.as_raw(), [w, h, 4], [dw, dh], method, |v| v as f32),
+        DynamicImage::ImageLuma8(b) => resample(b.as_raw(), [w, h, 1], [dw, dh], method, |v| v as f32),
+        DynamicImage::ImageLumaA8(b) => resample(b.as_raw(), [w, h, 2], [dw, dh], method, |v| v as f32),
+        DynamicImage::ImageRgb16(b) => resample(b.as_raw(), [w, h, 3], [dw, dh], method, |v| v as f32 / 257.0),
+        DynamicImage::ImageRgba16(b) => resample(b.as_raw(), [w, h, 4], [dw, dh], method, |v| v as f32 / 257.0),
+        DynamicImage::ImageLuma16(b) => resample(b.as_raw(), [w, h, 1], [dw, dh], method, |v| v as f32 / 257.0),
+        DynamicImage::ImageLumaA16(b) => resample(b.as_raw(), [w, h, 2], [dw, dh], method, |v| v as f32 / 257.0),
+        DynamicImage::ImageRgb32F(b) => resample(b.as_raw(), [w, h, 3], [dw, dh], method, |v| v * 255.0),
+        DynamicImage::ImageRgba32F(b) => resample(b.as_raw(), [w, h, 4], [dw, dh], method, |v| v * 255.0),
         other => {
             let b = other.to_rgb32f();
-            resample(b.as_raw(), w, h, 3, dw, dh, method, |v| v * 255.0)
+            resample(b.as_raw(), [w, h, 3], [dw, dh], method, |v| v * 255.0)
         }
     }
 }
@@ -140,12 +146,12 @@ fn gaussian5(v: &mut [f32], w: usize, h: usize) {
 pub fn tplsd_lighting(rgb: &mut [f32], w: usize, h: usize) {
     let v: Vec<f32> = rgb.chunks_exact(3).map(|p| p[0].max(p[1]).max(p[2])).collect();
     let (sw, sh) = ((w / 4).max(1), (h / 4).max(1));
-    let mut small = resample(&v, w, h, 1, sw, sh, Resize::Bilinear, |x| x);
-    let small: Vec<f32> = small.chunks_exact_mut(3).map(|p| p[0]).collect();
-    let mut small = small;
+    // resample returns RGB; the three channels are equal here, keep one.
+    let mut small: Vec<f32> =
+        resample(&v, [w, h, 1], [sw, sh], Resize::Bilinear, |x| x).into_iter().step_by(3).collect();
     gaussian5(&mut small, sw, sh);
-    let big = resample(&small, sw, sh, 1, w, h, Resize::Bilinear, |x| x);
-    let mut blur: Vec<f32> = big.chunks_exact(3).map(|p| p[0]).collect();
+    let mut blur: Vec<f32> =
+        resample(&small, [sw, sh, 1], [w, h], Resize::Bilinear, |x| x).into_iter().step_by(3).collect();
     gaussian5(&mut blur, w, h);
     for ((p, &vv), &b) in rgb.chunks_exact_mut(3).zip(&v).zip(&blur) {
         let nv = (vv - b + 127.5).clamp(0.0, 255.0);

@@ -136,13 +136,16 @@ impl ModelSpec {
         match name {
             "tplsd" => Ok(Self::tplsd()),
             "mlsd" => Ok(Self::mlsd()),
-            other => Err(Error::InvalidValue(format!("unknown model spec preset {other:?}; expected \"tplsd\", \"mlsd\" or a JSON file"))),
+            other => Err(Error::InvalidValue(format!(
+                "unknown model spec preset {other:?}; expected \"tplsd\", \"mlsd\" or a JSON file"
+            ))),
         }
     }
 
     /// Parses a spec from JSON text; `origin` names the source in errors.
     pub fn from_json(text: &str, origin: &Path) -> Result<Self> {
-        let spec: ModelSpec = serde_json::from_str(text).map_err(|e| Error::format(origin, format!("invalid model spec: {e}")))?;
+        let spec: ModelSpec =
+            serde_json::from_str(text).map_err(|e| Error::format(origin, format!("invalid model spec: {e}")))?;
         spec.decode.validate().map_err(|e| Error::format(origin, e.to_string()))?;
         Ok(spec)
     }
@@ -154,7 +157,9 @@ impl ModelSpec {
         }
         let path = Path::new(s);
         if !path.exists() {
-            return Err(Error::InvalidValue(format!("{s:?} is neither a spec preset (\"tplsd\", \"mlsd\") nor an existing JSON file")));
+            return Err(Error::InvalidValue(format!(
+                "{s:?} is neither a spec preset (\"tplsd\", \"mlsd\") nor an existing JSON file"
+            )));
         }
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
         Self::from_json(&text, path)

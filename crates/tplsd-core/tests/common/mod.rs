@@ -32,7 +32,9 @@ pub fn init_ort() -> bool {
             tplsd_core::infer::init_runtime(Some(&p)).expect("ONNX Runtime loads");
             true
         }
-        None if std::env::var_os("CI").is_some() => panic!("ONNX Runtime not found: set ORT_DYLIB_PATH or pip install onnxruntime"),
+        None if std::env::var_os("CI").is_some() => {
+            panic!("ONNX Runtime not found: set ORT_DYLIB_PATH or pip install onnxruntime")
+        }
         None => {
             eprintln!("SKIPPED: ONNX Runtime not found (set ORT_DYLIB_PATH or pip install onnxruntime)");
             false
