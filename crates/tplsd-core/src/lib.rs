@@ -4,6 +4,7 @@
 pub mod decode;
 mod error;
 pub mod infer;
+pub mod metrics;
 pub mod segment;
 
 pub use decode::{DecodeConfig, Maps, Peak, decode, decode_batch, peaks};

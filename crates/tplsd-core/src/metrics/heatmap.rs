@@ -1,0 +1,434 @@
+//! Pixel-based F-score (FH) and AP (APH), the Wireframe benchmark's definition (L-CNN's
+//! `eval-APH.py` with `matlab/eval_release.m`).
+//!
+//! For each score threshold `t`, the predictions with score > `t` and the ground truth are drawn
+//! as binary maps at the original image size: `ceil(length)` points per segment spaced evenly from
+//! start to end (MATLAB's `linspace`), each marking the pixel that contains it (`floor(x)`,
+//! `floor(y)`, clamped into the image). Predicted and ground-truth pixels are then matched
+//! one-to-one when at most `max_dist * diagonal` apart. The reference uses BSDS
+//! `correspondPixels` (a randomised min-cost matching); here the matching is an exact
+//! maximum-cardinality bipartite matching (Hopcroft-Karp), deterministic.
+//!
+//! Dataset mode (default, L-CNN's): `P = sum matched / sum predicted pixels`,
+//! `R = sum matched / sum ground-truth pixels` over all images. Per-image mode (the original
+//! Wireframe code): the means of each image's `matched / (predicted + 1e-15)` and
+//! `matched / (ground truth + 1e-15)`. FH is the best `2PR / (P + R)` over the thresholds; APH is
+//! the all-point AP of the threshold points with recall sorted ascending and precision descending,
+//! as `eval-APH.py` computes it, in percent.
+
+use std::collections::VecDeque;
+
+use serde::{Deserialize, Serialize};
+
+use super::{Checked, PrCurve, ap_envelope};
+use crate::{Error, Result};
+
+/// FH/APH settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct HeatmapConfig {
+    /// Score thresholds; a prediction is kept at `t` when its score is > `t`.
+    /// Default 0.05, 0.10, ..., 0.95.
+    pub thresholds: Vec<f64>,
+    /// Matching radius as a fraction of the image diagonal (0.01).
+    pub max_dist: f64,
+    /// Average precision and recall per image (the original Wireframe code) instead of summing
+    /// pixel counts over the dataset (L-CNN's convention, default).
+    pub per_image: bool,
+}
+
+impl Default for HeatmapConfig {
+    fn default() -> Self {
+        HeatmapConfig { thresholds: (1..=19).map(|i| i as f64 * 0.05).collect(), max_dist: 0.01, per_image: false }
+    }
+}
+
+impl HeatmapConfig {
+    /// Checks the ranges.
+    pub fn validate(&self) -> Result<()> {
+        if self.thresholds.is_empty() || self.thresholds.iter().any(|t| t.is_nan()) {
+            return Err(Error::InvalidValue(format!(
+                "FH thresholds must be a non-empty list of numbers, got {:?}",
+                self.thresholds
+            )));
+        }
+        if !(self.max_dist > 0.0 && self.max_dist < 1.0) {
+            return Err(Error::InvalidValue(format!("FH max_dist must be in (0, 1), got {}", self.max_dist)));
+        }
+        Ok(())
+    }
+}
+
+/// FH and APH over a set of images.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct HeatmapResult {
+    /// Best F-score over the thresholds, a fraction.
+    pub fh: f64,
+    /// AP over the threshold points, percent.
+    pub aph: f64,
+    /// Precision, recall and threshold at each point, in the order of the configured thresholds.
+    pub curve: PrCurve,
+    /// Matched, predicted and ground-truth pixels summed over images, per threshold.
+    pub matched: Vec<usize>,
+    /// Predicted pixels per threshold.
+    pub pred_pixels: Vec<usize>,
+    /// Ground-truth pixels.
+    pub gt_pixels: usize,
+    /// Whether precision and recall are per-image means.
+    pub per_image: bool,
+}
+
+/// One image's pixel counts, per threshold (configured order).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ImageCounts {
+    /// Ground-truth pixels.
+    pub gt_pixels: usize,
+    /// Predicted pixels.
+    pub pred_pixels: Vec<usize>,
+    /// Matched pixel pairs.
+    pub matched: Vec<usize>,
+}
+
+const NONE: u32 = u32::MAX;
+
+/// Marks the pixels of each segment, MATLAB-style: `ceil(length)` evenly spaced points from start
+/// to end (one point: the end), each at pixel `(floor(x), floor(y))` clamped into the image.
+/// Calls `mark(pixel_index, segment_index)`.
+pub fn rasterize(lines: &[[f64; 4]], w: usize, h: usize, mut mark: impl FnMut(usize, usize)) {
+    for (k, l) in lines.iter().enumerate() {
+        let n = ((l[2] - l[0]).powi(2) + (l[3] - l[1]).powi(2)).sqrt().ceil() as usize;
+        for j in 0..n {
+            let t = if n == 1 { 1.0 } else { j as f64 / (n - 1) as f64 };
+            let (x, y) = (l[0] + (l[2] - l[0]) * t, l[1] + (l[3] - l[1]) * t);
+            let xi = (x.floor().max(0.0) as usize).min(w - 1);
+            let yi = (y.floor().max(0.0) as usize).min(h - 1);
+            mark(yi * w + xi, k);
+        }
+    }
+}
+
+/// A growing bipartite matching between predicted pixels (left, added in batches) and
+/// ground-truth pixels (right), kept maximum by Hopcroft-Karp after every batch.
+struct Matching {
+    /// Left vertices' neighbours (ground-truth pixel ids, nearest first), CSR.
+    adj_start: Vec<usize>,
+    adj: Vec<u32>,
+    mate_left: Vec<u32>,
+    mate_right: Vec<u32>,
+    /// Left vertices with at least one neighbour that are not matched.
+    free: Vec<u32>,
+    size: usize,
+}
+
+impl Matching {
+    fn new(n_right: usize) -> Self {
+        Matching {
+            adj_start: vec![0],
+            adj: Vec::new(),
+            mate_left: Vec::new(),
+            mate_right: vec![NONE; n_right],
+            free: Vec::new(),
+            size: 0,
+        }
+    }
+
+    fn neighbours(&self, u: u32) -> &[u32] {
+        &self.adj[self.adj_start[u as usize]..self.adj_start[u as usize + 1]]
+    }
+
+    /// Adds a left vertex with its neighbours; matches it greedily to the nearest free one.
+    fn add(&mut self, neighbours: impl Iterator<Item = u32>) {
+        let u = self.mate_left.len() as u32;
+        self.adj.extend(neighbours);
+        self.adj_start.push(self.adj.len());
+        let mate = self.neighbours(u).iter().copied().find(|&g| self.mate_right[g as usize] == NONE);
+        match mate {
+            Some(g) => {
+                self.mate_right[g as usize] = u;
+                self.mate_left.push(g);
+                self.size += 1;
+            }
+            None => {
+                self.mate_left.push(NONE);
+                if !self.neighbours(u).is_empty() {
+                    self.free.push(u);
+                }
+            }
+        }
+    }
+
+    /// Augments until maximum (Hopcroft-Karp phases: BFS layers from all free left vertices,
+    /// then vertex-disjoint shortest augmenting paths by iterative DFS).
+    fn maximize(&mut self) {
+        let n = self.mate_left.len();
+        let mut dist = vec![u32::MAX; n];
+        let mut queue = VecDeque::new();
+        loop {
+            self.free.retain(|&u| self.mate_left[u as usize] == NONE);
+            if self.free.is_empty() {
+                return;
+            }
+            dist.iter_mut().for_each(|d| *d = u32::MAX);
+            queue.clear();
+            for &u in &self.free {
+                dist[u as usize] = 0;
+                queue.push_back(u);
+            }
+            let mut limit = u32::MAX;
+            while let Some(u) = queue.pop_front() {
+                let du = dist[u as usize];
+                if du >= limit {
+                    continue;
+                }
+                for &g in self.neighbours(u) {
+                    let v = self.mate_right[g as usize];
+                    if v == NONE {
+                        limit = limit.min(du + 1);
+                    } else if dist[v as usize] == u32::MAX {
+                        dist[v as usize] = du + 1;
+                        queue.push_back(v);
+                    }
+                }
+            }
+            if limit == u32::MAX {
+                return;
+            }
+            let mut augmented = 0;
+            let free = std::mem::take(&mut self.free);
+            for &u in &free {
+                if self.augment(u, &mut dist, limit) {
+                    augmented += 1;
+                }
+            }
+            self.free = free;
+            self.size += augmented;
+            if augmented == 0 {
+                return;
+            }
+        }
+    }
+
+    /// One shortest augmenting path from free `u0` along the BFS layers, if any.
+    fn augment(&mut self, u0: u32, dist: &mut [u32], limit: u32) -> bool {
+        // (left vertex, next neighbour to try, right vertex taken to go deeper)
+        let mut stack: Vec<(u32, usize, u32)> = vec![(u0, 0, NONE)];
+        while let Some(&(u, k, _)) = stack.last() {
+            let du = dist[u as usize];
+            let nb = self.neighbours(u);
+            let mut next = None;
+            for (i, &g) in nb.iter().enumerate().skip(k) {
+                let v = self.mate_right[g as usize];
+                if v == NONE {
+                    if du + 1 == limit {
+                        next = Some((i, g, None));
+                        break;
+                    }
+                } else if dist[v as usize] == du + 1 {
+                    next = Some((i, g, Some(v)));
+                    break;
+                }
+            }
+            match next {
+                Some((i, g, None)) => {
+                    // Free right vertex reached: flip the path.
+                    let top = stack.len() - 1;
+                    stack[top].1 = i + 1;
+                    stack[top].2 = g;
+                    for &(lu, _, rg) in &stack {
+                        self.mate_left[lu as usize] = rg;
+                        self.mate_right[rg as usize] = lu;
+                    }
+                    return true;
+                }
+                Some((i, g, Some(v))) => {
+                    let top = stack.len() - 1;
+                    stack[top].1 = i + 1;
+                    stack[top].2 = g;
+                    stack.push((v, 0, NONE));
+                }
+                None => {
+                    dist[u as usize] = u32::MAX; // dead end for this phase
+                    stack.pop();
+                }
+            }
+        }
+        false
+    }
+}
+
+/// One image's matched and drawn pixel counts at every threshold.
+pub(crate) fn image_counts(c: &Checked, cfg: &HeatmapConfig) -> ImageCounts {
+    let (w, h) = (c.width.round().max(1.0) as usize, c.height.round().max(1.0) as usize);
+    // Ground-truth pixels: grid of ids.
+    let mut grid = vec![NONE; w * h];
+    let mut n_gt = 0u32;
+    rasterize(&c.gt, w, h, |p, _| {
+        if grid[p] == NONE {
+            grid[p] = n_gt;
+            n_gt += 1;
+        }
+    });
+    // Predicted pixels with the best score of the segments drawn through them.
+    let mut best = vec![f64::NEG_INFINITY; w * h];
+    rasterize(&c.pred, w, h, |p, k| best[p] = best[p].max(c.scores[k]));
+    let mut pred: Vec<(f64, usize)> =
+        best.iter().enumerate().filter(|(_, s)| s.is_finite()).map(|(p, &s)| (s, p)).collect();
+    drop(best);
+    pred.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+
+    let r = cfg.max_dist * ((w * w + h * h) as f64).sqrt();
+    let ri = r.floor() as i64;
+    let mut disk: Vec<(i64, i64)> = Vec::new();
+    for dy in -ri..=ri {
+        for dx in -ri..=ri {
+            if ((dx * dx + dy * dy) as f64) <= r * r {
+                disk.push((dx, dy));
+            }
+        }
+    }
+    disk.sort_by_key(|&(dx, dy)| (dx * dx + dy * dy, dy, dx));
+
+    let mut m = Matching::new(n_gt as usize);
+    let mut order: Vec<usize> = (0..cfg.thresholds.len()).collect();
+    order.sort_by(|&a, &b| cfg.thresholds[b].total_cmp(&cfg.thresholds[a]));
+    let (mut matched, mut drawn) = (vec![0; cfg.thresholds.len()], vec![0; cfg.thresholds.len()]);
+    let mut next = 0;
+    for &ti in &order {
+        let t = cfg.thresholds[ti];
+        while next < pred.len() && pred[next].0 > t {
+            let p = pred[next].1;
+            let (x, y) = ((p % w) as i64, (p / w) as i64);
+            let neighbours = disk.iter().filter_map(|&(dx, dy)| {
+                let (xx, yy) = (x + dx, y + dy);
+                let inside = xx >= 0 && yy >= 0 && (xx as usize) < w && (yy as usize) < h;
+                inside.then(|| grid[yy as usize * w + xx as usize]).filter(|&g| g != NONE)
+            });
+            m.add(neighbours);
+            next += 1;
+        }
+        m.maximize();
+        matched[ti] = m.size;
+        drawn[ti] = next;
+    }
+    ImageCounts { gt_pixels: n_gt as usize, pred_pixels: drawn, matched }
+}
+
+/// FH and APH from per-image counts.
+pub(crate) fn summarize(images: &[&ImageCounts], cfg: &HeatmapConfig) -> HeatmapResult {
+    let k = cfg.thresholds.len();
+    let mut matched = vec![0usize; k];
+    let mut pred_pixels = vec![0usize; k];
+    let gt_pixels: usize = images.iter().map(|c| c.gt_pixels).sum();
+    for c in images {
+        for i in 0..k {
+            matched[i] += c.matched[i];
+            pred_pixels[i] += c.pred_pixels[i];
+        }
+    }
+    let mut curve = PrCurve { score: cfg.thresholds.clone(), ..PrCurve::default() };
+    for i in 0..k {
+        let (p, r) = if cfg.per_image {
+            let n = images.len().max(1) as f64;
+            let p: f64 = images.iter().map(|c| c.matched[i] as f64 / (c.pred_pixels[i] as f64 + 1e-15)).sum();
+            let r: f64 = images.iter().map(|c| c.matched[i] as f64 / (c.gt_pixels as f64 + 1e-15)).sum();
+            (p / n, r / n)
+        } else {
+            (matched[i] as f64 / (pred_pixels[i] as f64).max(1e-9), matched[i] as f64 / (gt_pixels as f64).max(1e-9))
+        };
+        curve.precision.push(p);
+        curve.recall.push(r);
+    }
+    let mut rec = curve.recall.clone();
+    rec.sort_by(f64::total_cmp);
+    let mut prec = curve.precision.clone();
+    prec.sort_by(|a, b| b.total_cmp(a));
+    HeatmapResult {
+        fh: curve.best_f(),
+        aph: 100.0 * ap_envelope(&rec, &prec),
+        curve,
+        matched,
+        pred_pixels,
+        gt_pixels,
+        per_image: cfg.per_image,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Maximum matching by brute force (Kuhn's algorithm, recursive, on an explicit graph).
+    fn kuhn(adj: &[Vec<u32>], n_right: usize) -> usize {
+        fn try_k(u: usize, adj: &[Vec<u32>], seen: &mut [bool], mate: &mut [usize]) -> bool {
+            for &g in &adj[u] {
+                let g = g as usize;
+                if !seen[g] {
+                    seen[g] = true;
+                    if mate[g] == usize::MAX || try_k(mate[g], adj, seen, mate) {
+                        mate[g] = u;
+                        return true;
+                    }
+                }
+            }
+            false
+        }
+        let mut mate = vec![usize::MAX; n_right];
+        (0..adj.len()).filter(|&u| try_k(u, adj, &mut vec![false; n_right], &mut mate)).count()
+    }
+
+    #[test]
+    fn hopcroft_karp_is_maximum_where_greedy_is_not() {
+        // Greedy takes 0-0 and leaves 1 unmatched; the maximum is 2 (0-1, 1-0).
+        let adj = vec![vec![0u32, 1], vec![0u32]];
+        let mut m = Matching::new(2);
+        for a in &adj {
+            m.add(a.iter().copied());
+        }
+        assert_eq!(m.size, 1);
+        m.maximize();
+        assert_eq!(m.size, 2);
+    }
+
+    #[test]
+    fn incremental_matching_equals_brute_force_on_random_graphs() {
+        let mut s = 42u64;
+        let mut rnd = |n: u64| {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 33) % n
+        };
+        for _ in 0..200 {
+            let (nl, nr) = (1 + rnd(30) as usize, 1 + rnd(30) as usize);
+            let adj: Vec<Vec<u32>> = (0..nl).map(|_| (0..rnd(5)).map(|_| rnd(nr as u64) as u32).collect()).collect();
+            let mut m = Matching::new(nr);
+            // Added in two batches, as thresholds do.
+            let cut = rnd(nl as u64 + 1) as usize;
+            for a in &adj[..cut] {
+                m.add(a.iter().copied());
+            }
+            m.maximize();
+            assert_eq!(m.size, kuhn(&adj[..cut], nr));
+            for a in &adj[cut..] {
+                m.add(a.iter().copied());
+            }
+            m.maximize();
+            assert_eq!(m.size, kuhn(&adj, nr));
+            // A valid matching: mates agree.
+            for (u, &g) in m.mate_left.iter().enumerate() {
+                if g != NONE {
+                    assert_eq!(m.mate_right[g as usize], u as u32);
+                    assert!(adj[u].contains(&g));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn rasterize_like_matlab_linspace() {
+        let mut px = Vec::new();
+        rasterize(&[[0.5, 0.5, 3.5, 0.5]], 10, 10, |p, _| px.push(p));
+        assert_eq!(px, vec![0, 1, 2, 3]);
+        px.clear();
+        rasterize(&[[-5.0, 20.0, -5.0, 20.5]], 10, 10, |p, _| px.push(p));
+        assert_eq!(px, vec![90]); // one point, clamped into the corner
+    }
+}

@@ -1,0 +1,174 @@
+//! Line-matching AP (LAP) and the line matching score (LMS), TP-LSD's definition
+//! (`Metrics/LAP/lib/Evaluator_line.py`).
+//!
+//! LMS(pred, gt), in the 128 x 128 frame: both segments are translated by the ground truth's
+//! midpoint and their endpoints lifted to `(x / f, y / f, 1)`; `theta` is the angle between the
+//! normals of the two planes through the origin, folded to at most 90 degrees. The prediction is
+//! projected onto the ground truth's direction and clipped to it (the covered length). With
+//! `r_gt = covered / len_gt` and `r_pred = |covered / cos(phi)| / len_pred` (`phi` the angle
+//! between the segments), `LMS = (1 - theta / eta_theta) * clip((r_gt + r_pred) / 2, 0, 1)` when
+//! `theta < eta_theta`, the overlap is positive and both ratios are at least `eta_l`; else 0.
+//!
+//! Each prediction takes its highest-LMS ground truth (the first on ties); in the pooled ranking
+//! it is a true positive iff that LMS is at least `lms_threshold` and the segment is unused.
+
+use serde::{Deserialize, Serialize};
+
+use super::{PrCurve, ap_envelope};
+use crate::{Error, Result};
+
+/// LAP settings (the reference's values by default).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LapConfig {
+    /// Angle limit eta_theta, degrees.
+    pub eta_theta: f64,
+    /// Length ratio limit eta_l.
+    pub eta_l: f64,
+    /// Virtual focal length f.
+    pub focal: f64,
+    /// A prediction is a true positive when its LMS is at least this.
+    pub lms_threshold: f64,
+}
+
+impl Default for LapConfig {
+    fn default() -> Self {
+        LapConfig { eta_theta: 10.0, eta_l: 0.5, focal: 24.0, lms_threshold: 0.5 }
+    }
+}
+
+impl LapConfig {
+    /// Checks the ranges.
+    pub fn validate(&self) -> Result<()> {
+        let ok = self.eta_theta > 0.0
+            && self.eta_theta <= 90.0
+            && self.eta_l >= 0.0
+            && self.focal > 0.0
+            && self.lms_threshold > 0.0;
+        if !ok {
+            return Err(Error::InvalidValue(format!("LAP settings out of range: {self:?}")));
+        }
+        Ok(())
+    }
+}
+
+/// LAP over a set of images.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LapResult {
+    /// AP in percent as the reference computes it: recall and precision arrays sorted
+    /// independently (recall ascending, precision descending) before all-point interpolation.
+    pub ap_reference: f64,
+    /// Standard all-point AP in percent, on the curve in ranking order.
+    pub ap_standard: f64,
+    /// True positives.
+    pub tp: usize,
+    /// False positives.
+    pub fp: usize,
+    /// Ground-truth segments.
+    pub npos: usize,
+    /// The pooled precision-recall curve (ranking order).
+    pub curve: PrCurve,
+}
+
+fn unit_normal(l: &[f64; 4], cx: f64, cy: f64, f: f64) -> [f64; 3] {
+    let a = [(l[0] - cx) / f, (l[1] - cy) / f, 1.0];
+    let b = [(l[2] - cx) / f, (l[3] - cy) / f, 1.0];
+    let n = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+    let norm = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+    n.map(|v| v / norm)
+}
+
+/// The line matching score of a prediction against one ground-truth segment (frame coordinates).
+pub fn lms(pred: &[f64; 4], gt: &[f64; 4], cfg: &LapConfig) -> f64 {
+    let (cx, cy) = ((gt[0] + gt[2]) / 2.0, (gt[1] + gt[3]) / 2.0);
+    let (ng, np) = (unit_normal(gt, cx, cy, cfg.focal), unit_normal(pred, cx, cy, cfg.focal));
+    let dot = (ng[0] * np[0] + ng[1] * np[1] + ng[2] * np[2]).clamp(-1.0, 1.0);
+    let mut theta = dot.acos().to_degrees();
+    if theta > 90.0 {
+        theta = 180.0 - theta;
+    }
+    // NaN (a zero-length prediction) fails this test too.
+    if !(theta < cfg.eta_theta) {
+        return 0.0;
+    }
+    let (gx, gy) = (gt[2] - gt[0], gt[3] - gt[1]);
+    let len_gt = (gx * gx + gy * gy).sqrt();
+    let (ux, uy) = (gx / len_gt, gy / len_gt);
+    let t1 = (pred[0] - gt[0]) * ux + (pred[1] - gt[1]) * uy;
+    let t2 = (pred[2] - gt[0]) * ux + (pred[3] - gt[1]) * uy;
+    let (lo, hi) = if t1 > t2 { (t2, t1) } else { (t1, t2) };
+    let (lo, hi) = (lo.clamp(0.0, len_gt), hi.clamp(0.0, len_gt));
+    if lo >= len_gt || hi <= 0.0 {
+        return 0.0;
+    }
+    let covered = (hi - lo).abs();
+    let r_gt = covered / len_gt;
+    if r_gt < cfg.eta_l {
+        return 0.0;
+    }
+    let (px, py) = (pred[2] - pred[0], pred[3] - pred[1]);
+    let len_pred = (px * px + py * py).sqrt();
+    let cos_phi = ((px * gx + py * gy) / len_pred / len_gt).clamp(-1.0, 1.0);
+    // cos(acos(.)), as the reference computes it.
+    let r_pred = (covered / cos_phi.acos().cos()).abs() / len_pred;
+    if !(r_pred >= cfg.eta_l) {
+        return 0.0;
+    }
+    (1.0 - theta / cfg.eta_theta) * ((r_gt + r_pred) / 2.0).clamp(0.0, 1.0)
+}
+
+/// The best-LMS ground truth of a prediction: `(index, lms)`, `None` when every LMS is 0.
+pub fn best_match(pred: &[f64; 4], gt: &[[f64; 4]], cfg: &LapConfig) -> Option<(usize, f64)> {
+    let mut best: Option<(usize, f64)> = None;
+    for (j, g) in gt.iter().enumerate() {
+        let s = lms(pred, g, cfg);
+        if s > best.map_or(0.0, |(_, b)| b) {
+            best = Some((j, s));
+        }
+    }
+    best
+}
+
+/// True-positive flags of one image's predictions (rank order, frame coordinates).
+pub fn image_tp(pred: &[[f64; 4]], gt: &[[f64; 4]], cfg: &LapConfig) -> Vec<bool> {
+    let mut used = vec![false; gt.len()];
+    pred.iter()
+        .map(|p| match best_match(p, gt, cfg) {
+            Some((j, s)) if s >= cfg.lms_threshold && !used[j] => {
+                used[j] = true;
+                true
+            }
+            _ => false,
+        })
+        .collect()
+}
+
+/// LAP from the pooled true-positive flags and curve.
+pub fn summarize(tp: &[bool], curve: PrCurve, npos: usize) -> LapResult {
+    let ap_standard = 100.0 * ap_envelope(&curve.recall, &curve.precision);
+    let mut rec = curve.recall.clone();
+    rec.sort_by(f64::total_cmp);
+    let mut prec = curve.precision.clone();
+    prec.sort_by(|a, b| b.total_cmp(a));
+    let ntp = tp.iter().filter(|&&t| t).count();
+    LapResult { ap_reference: 100.0 * ap_envelope(&rec, &prec), ap_standard, tp: ntp, fp: tp.len() - ntp, npos, curve }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn symmetric_in_endpoint_order() {
+        let cfg = LapConfig::default();
+        let g = [20.0, 64.0, 100.0, 64.0];
+        let p = [22.0, 63.0, 90.0, 65.5];
+        let flip = |l: [f64; 4]| [l[2], l[3], l[0], l[1]];
+        let s = lms(&p, &g, &cfg);
+        assert!(s > 0.0);
+        for (a, b) in [(flip(p), g), (p, flip(g)), (flip(p), flip(g))] {
+            assert!((lms(&a, &b, &cfg) - s).abs() < 1e-12);
+        }
+        assert_eq!(lms(&[5.0, 5.0, 5.0, 5.0], &g, &cfg), 0.0);
+    }
+}
