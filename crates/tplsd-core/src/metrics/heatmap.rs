@@ -425,8 +425,9 @@ mod tests {
     #[test]
     fn rasterize_like_matlab_linspace() {
         let mut px = Vec::new();
+        // Length 3: ceil(3) = 3 points at x = 0.5, 2.0, 3.5; pixel 1 gets none, as in MATLAB.
         rasterize(&[[0.5, 0.5, 3.5, 0.5]], 10, 10, |p, _| px.push(p));
-        assert_eq!(px, vec![0, 1, 2, 3]);
+        assert_eq!(px, vec![0, 2, 3]);
         px.clear();
         rasterize(&[[-5.0, 20.0, -5.0, 20.5]], 10, 10, |p, _| px.push(p));
         assert_eq!(px, vec![90]); // one point, clamped into the corner

@@ -88,7 +88,7 @@ pub fn lms(pred: &[f64; 4], gt: &[f64; 4], cfg: &LapConfig) -> f64 {
         theta = 180.0 - theta;
     }
     // NaN (a zero-length prediction) fails this test too.
-    if !(theta < cfg.eta_theta) {
+    if theta.is_nan() || theta >= cfg.eta_theta {
         return 0.0;
     }
     let (gx, gy) = (gt[2] - gt[0], gt[3] - gt[1]);
@@ -111,7 +111,7 @@ pub fn lms(pred: &[f64; 4], gt: &[f64; 4], cfg: &LapConfig) -> f64 {
     let cos_phi = ((px * gx + py * gy) / len_pred / len_gt).clamp(-1.0, 1.0);
     // cos(acos(.)), as the reference computes it.
     let r_pred = (covered / cos_phi.acos().cos()).abs() / len_pred;
-    if !(r_pred >= cfg.eta_l) {
+    if r_pred.is_nan() || r_pred < cfg.eta_l {
         return 0.0;
     }
     (1.0 - theta / cfg.eta_theta) * ((r_gt + r_pred) / 2.0).clamp(0.0, 1.0)
