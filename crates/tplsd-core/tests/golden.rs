@@ -16,9 +16,12 @@ fn lines(v: &Value) -> Vec<[f64; 4]> {
         .collect()
 }
 
+/// (width, height, ground truth, predictions, scores)
+type Image = (f64, f64, Vec<[f64; 4]>, Vec<[f64; 4]>, Vec<f64>);
+
 struct Case {
     name: String,
-    images: Vec<(f64, f64, Vec<[f64; 4]>, Vec<[f64; 4]>, Vec<f64>)>,
+    images: Vec<Image>,
 }
 
 fn cases(v: &Value) -> Vec<(Case, Value)> {
