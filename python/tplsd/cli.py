@@ -74,6 +74,75 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     return 0
 
 
+LCNN_FH_THRESHOLDS = [0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.97, 0.99, 0.995, 0.999, 0.9995, 0.9999]
+
+
+def _fh_thresholds(text: Optional[str]):
+    """None (default sweep), 'lcnn', 'log:LO:HI:N' or a comma-separated list."""
+    if text is None:
+        return None
+    if text == "lcnn":
+        return LCNN_FH_THRESHOLDS
+    if text.startswith("log:"):
+        try:
+            lo, hi, n = text[4:].split(":")
+            import numpy as np
+
+            return [float(v) for v in np.geomspace(float(lo), float(hi), int(n))]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"--fh-thresholds {text!r}: expected log:LO:HI:N") from None
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--fh-thresholds {text!r}: expected numbers separated by commas") from None
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from . import TplsdError
+    from .io import load_ground_truth, load_predictions
+    from .metrics import METRICS, evaluate
+
+    metrics = tuple(m.strip().lower() for m in args.metrics.split(",") if m.strip())
+    bad = [m for m in metrics if m not in METRICS]
+    if bad:
+        print(f"error: unknown metrics {bad}; choose from {','.join(METRICS)}", file=sys.stderr)
+        return 2
+    try:
+        gt = load_ground_truth(args.gt)
+        pred = load_predictions(args.pred, gt)
+        sap_t = [float(v) for v in args.sap_thresholds.split(",")]
+        report = evaluate(pred, gt, metrics, sap_thresholds=sap_t, fh_thresholds=args.fh_thresholds,
+                          fh_per_image=args.fh_per_image, progress=True)
+    except (TplsdError, OSError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    c = report["counts"]
+    print(f"{c['images']} images, {c['gt']} ground-truth segments, {c['pred']} predicted segments")
+    keys = [k for k in report if k.startswith("sAP")] + [k for k in ("LAP", "LAP_standard", "FH", "APH") if k in report]
+    print("  ".join(f"{k:>12}" for k in keys))
+    print("  ".join(f"{report[k]:>12.4f}" if k == "FH" else f"{report[k]:>12.2f}" for k in keys))
+    for k, v in report["warnings"].items():
+        if v:
+            print(f"warning: {v} {k.replace('_', ' ')}", file=sys.stderr)
+    un = report["unmatched"]
+    if un["pred_without_gt"]:
+        print(f"warning: {len(un['pred_without_gt'])} prediction records have no ground truth and were not scored: "
+              + ", ".join(un["pred_without_gt"][:10]) + (" ..." if len(un["pred_without_gt"]) > 10 else ""), file=sys.stderr)
+    if un["gt_without_pred"]:
+        print(f"warning: {len(un['gt_without_pred'])} images have no predictions (their ground truth counts as missed)",
+              file=sys.stderr)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=1)
+        print(f"wrote {args.json}", file=sys.stderr)
+    if args.plot:
+        from .plot import plot_reports
+
+        plot_reports(report, args.plot)
+        print(f"wrote {args.plot}", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -97,6 +166,24 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--provider", default="cpu", help="cpu (default) or cuda[:N]")
     d.add_argument("--threads", type=int, default=0, help="ONNX Runtime threads (default 0: its choice)")
     d.set_defaults(func=_cmd_detect)
+
+    e = sub.add_parser("eval", help="evaluate predictions: sAP, LAP, FH/APH",
+                       description="Evaluate line predictions against ground truth with sAP (L-CNN), LAP (TP-LSD) "
+                                   "and FH/APH (Wireframe benchmark).")
+    e.add_argument("--gt", required=True, help="ground truth: L-CNN/HAWP JSON, or a YorkUrban directory of "
+                                               "*LinesAndVP.mat")
+    e.add_argument("--pred", required=True, help="predictions: tplsd detect --json output, HAWP JSON, or a "
+                                                 "directory of L-CNN npz files")
+    e.add_argument("--metrics", default="sap,lap,fh", help="comma-separated subset of sap,lap,fh (default all)")
+    e.add_argument("--sap-thresholds", default="5,10,15", help="sAP distance thresholds (default 5,10,15)")
+    e.add_argument("--fh-thresholds", type=_fh_thresholds, default=None,
+                   help="FH score thresholds: comma list, 'lcnn' (L-CNN's 12), or log:LO:HI:N "
+                        "(default 0.05,0.10,...,0.95)")
+    e.add_argument("--fh-per-image", action="store_true",
+                   help="average FH precision/recall per image (original Wireframe code) instead of summing pixels")
+    e.add_argument("--json", metavar="REPORT.json", help="write the full report")
+    e.add_argument("--plot", metavar="PR.png", help="draw the precision-recall curves")
+    e.set_defaults(func=_cmd_eval)
     return p
 
 

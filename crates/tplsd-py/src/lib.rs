@@ -4,12 +4,16 @@
 
 use image::DynamicImage;
 use ndarray::{Array1, Array2, ArrayViewD};
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{
+    IntoPyArray, PyArray1, PyArray2, PyArrayDyn, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
+    PyReadonlyArrayDyn, PyUntypedArrayMethods,
+};
 use pyo3::create_exception;
 use pyo3::exceptions::PyException;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyDictMethods};
 use tplsd_core::infer::{self, Detector as CoreDetector, ModelSpec};
+use tplsd_core::metrics::{EvalConfig, Evaluator as CoreEvaluator, Sample};
 use tplsd_core::{DecodeConfig, Error, Maps, Segment};
 
 create_exception!(tplsd._core, TplsdError, PyException, "Base class of every tplsd error.");
@@ -336,6 +340,61 @@ impl Detector {
     }
 }
 
+/// One image for the evaluator: (filename, width, height, gt (N, 4), pred (M, 4), scores (M,)).
+type Record<'py> =
+    (String, f64, f64, PyReadonlyArray2<'py, f64>, PyReadonlyArray2<'py, f64>, PyReadonlyArray1<'py, f64>);
+
+fn rows(a: &PyReadonlyArray2<'_, f64>, what: &str, name: &str) -> PyResult<Vec<[f64; 4]>> {
+    let v = a.as_array();
+    if v.ncols() != 4 && v.nrows() > 0 {
+        return Err(ShapeError::new_err(format!("{name}: {what} lines have shape {:?}; expected (N, 4)", v.shape())));
+    }
+    Ok(v.rows().into_iter().map(|r| [r[0], r[1], r[2], r[3]]).collect())
+}
+
+/// Evaluator(config_json): accumulates images, then summarises sAP, LAP and FH/APH.
+#[pyclass(module = "tplsd._core")]
+struct Evaluator {
+    inner: CoreEvaluator,
+}
+
+#[pymethods]
+impl Evaluator {
+    #[new]
+    #[pyo3(signature = (config_json="{}"))]
+    fn new(config_json: &str) -> PyResult<Self> {
+        let cfg: EvalConfig = serde_json::from_str(config_json)
+            .map_err(|e| InvalidValueError::new_err(format!("evaluator settings: {e}")))?;
+        cfg.validate().map_err(to_py)?;
+        Ok(Evaluator { inner: CoreEvaluator::new(cfg) })
+    }
+
+    /// update_batch(records): adds images, computed in parallel.
+    fn update_batch(&mut self, py: Python<'_>, records: Vec<Record<'_>>) -> PyResult<()> {
+        let mut owned = Vec::with_capacity(records.len());
+        for (name, w, h, gt, pred, scores) in &records {
+            let s = scores.as_array().to_vec();
+            owned.push((name.clone(), *w, *h, rows(gt, "ground-truth", name)?, rows(pred, "predicted", name)?, s));
+        }
+        let samples: Vec<Sample> = owned
+            .iter()
+            .map(|(name, w, h, gt, pred, scores)| Sample { filename: name, width: *w, height: *h, gt, pred, scores })
+            .collect();
+        let inner = &mut self.inner;
+        py.detach(|| inner.update_batch(&samples)).map_err(to_py)
+    }
+
+    /// summarize() -> str: the report as JSON.
+    fn summarize(&self, py: Python<'_>) -> String {
+        let inner = &self.inner;
+        py.detach(|| serde_json::to_string(&inner.summarize()).expect("reports serialise"))
+    }
+
+    fn __len__(&self) -> usize {
+        self.inner.len()
+    }
+}
+
 /// The compiled core of tplsd.
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -346,6 +405,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(init_runtime, m)?)?;
     m.add_function(wrap_pyfunction!(spec_json, m)?)?;
     m.add_class::<Detector>()?;
+    m.add_class::<Evaluator>()?;
     for (name, e) in [
         ("TplsdError", py.get_type::<TplsdError>()),
         ("ShapeError", py.get_type::<ShapeError>()),

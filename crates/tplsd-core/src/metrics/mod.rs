@@ -69,6 +69,8 @@ pub struct EvalConfig {
     pub lap: lap::LapConfig,
     /// FH/APH settings.
     pub heatmap: heatmap::HeatmapConfig,
+    /// Points kept per PR curve in the report (evenly spaced; APs use every point). 0 keeps all.
+    pub curve_points: usize,
 }
 
 impl Default for EvalConfig {
@@ -79,6 +81,7 @@ impl Default for EvalConfig {
             sap: sap::SapConfig::default(),
             lap: lap::LapConfig::default(),
             heatmap: heatmap::HeatmapConfig::default(),
+            curve_points: 1000,
         }
     }
 }
@@ -405,7 +408,9 @@ impl Evaluator {
             let per: Vec<(&str, &[f64], &[bool])> =
                 self.images.iter().map(|r| (r.filename.as_str(), r.scores.as_slice(), r.lap_tp.as_slice())).collect();
             let (tp, curve) = pooled_curve(&per, n_gt);
-            report.lap = Some(lap::summarize(&tp, curve, n_gt));
+            let mut result = lap::summarize(&tp, curve, n_gt);
+            result.curve = thin(result.curve, cfg.curve_points);
+            report.lap = Some(result);
         }
         if cfg.metrics.fh {
             let per: Vec<&heatmap::ImageCounts> = self.images.iter().filter_map(|r| r.heat.as_ref()).collect();
@@ -449,6 +454,10 @@ pub struct Report {
     pub warnings: Warnings,
     /// The settings used.
     pub config: EvalConfig,
+}
+
+fn thin(curve: PrCurve, n: usize) -> PrCurve {
+    if n == 0 { curve } else { curve.thinned(n) }
 }
 
 /// Evaluates all samples in one call (in parallel).
