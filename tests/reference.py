@@ -85,3 +85,43 @@ def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold
         lines.append(seg)
         scores.append(flat[i])
     return np.array(lines, np.float32).reshape(-1, 4), np.array(scores, np.float32)
+
+
+def lcnn_sap(preds, gts, thresholds=(5, 10, 15)):
+    """L-CNN's sAP (lcnn/metric.py msTPFP + ap, eval-sAP.py pooling), in NumPy, 128 frame.
+    ``preds``/``gts`` are lists of (lines (N, 4) x1 y1 x2 y2 in the 128 frame, scores) / lines,
+    each image's predictions in descending score order. Returns {t: AP in percent}."""
+    out = {}
+    n_gt = sum(len(g) for g in gts)
+    for t in thresholds:
+        tps, fps, scores = [], [], []
+        for (p, s), g in zip(preds, gts):
+            p = np.asarray(p, np.float64).reshape(-1, 2, 2)
+            g = np.asarray(g, np.float64).reshape(-1, 2, 2)
+            tp, fp = np.zeros(len(p)), np.zeros(len(p))
+            if len(g) and len(p):
+                diff = ((p[:, None, :, None] - g[:, None]) ** 2).sum(-1)
+                diff = np.minimum(diff[:, :, 0, 0] + diff[:, :, 1, 1], diff[:, :, 0, 1] + diff[:, :, 1, 0])
+                choice, dist = np.argmin(diff, 1), np.min(diff, 1)
+                hit = np.zeros(len(g), bool)
+                for i in range(len(p)):
+                    if dist[i] < t and not hit[choice[i]]:
+                        hit[choice[i]] = True
+                        tp[i] = 1
+                    else:
+                        fp[i] = 1
+            else:
+                fp[:] = 1
+            tps.append(tp)
+            fps.append(fp)
+            scores.append(np.asarray(s, np.float64))
+        tp, fp, sc = np.concatenate(tps), np.concatenate(fps), np.concatenate(scores)
+        order = np.argsort(-sc, kind="stable")
+        tp, fp = np.cumsum(tp[order]) / n_gt, np.cumsum(fp[order]) / n_gt
+        recall = np.concatenate(([0.0], tp, [1.0]))
+        precision = np.concatenate(([0.0], tp / np.maximum(tp + fp, 1e-9), [0.0]))
+        for i in range(precision.size - 1, 0, -1):
+            precision[i - 1] = max(precision[i - 1], precision[i])
+        i = np.where(recall[1:] != recall[:-1])[0]
+        out[t] = 100 * float(np.sum((recall[i + 1] - recall[i]) * precision[i + 1]))
+    return out

@@ -395,6 +395,47 @@ impl Evaluator {
     }
 }
 
+/// rasterize(lines (N, 4) float64, width, height) -> (height, width) uint8: the FH drawing of segments.
+#[pyfunction]
+fn rasterize<'py>(
+    py: Python<'py>,
+    lines: PyReadonlyArray2<'py, f64>,
+    width: usize,
+    height: usize,
+) -> PyResult<Bound<'py, PyArray2<u8>>> {
+    if width == 0 || height == 0 {
+        return Err(ShapeError::new_err(format!("image size {width}x{height} has no pixels")));
+    }
+    let l = rows(&lines, "", "rasterize")?;
+    let mut map = Array2::<u8>::zeros((height, width));
+    let flat = map.as_slice_mut().expect("new arrays are contiguous");
+    tplsd_core::metrics::heatmap::rasterize(&l, width, height, |p, _| flat[p] = 1);
+    Ok(map.into_pyarray(py))
+}
+
+/// match_pixels(pred (H, W), gt (H, W), max_dist=0.01) -> int: maximum one-to-one matching size.
+#[pyfunction]
+#[pyo3(signature = (pred, gt, max_dist=0.01))]
+fn match_pixels(
+    py: Python<'_>,
+    pred: PyReadonlyArray2<'_, u8>,
+    gt: PyReadonlyArray2<'_, u8>,
+    max_dist: f64,
+) -> PyResult<usize> {
+    let (p, g) = (pred.as_array(), gt.as_array());
+    if p.shape() != g.shape() {
+        return Err(ShapeError::new_err(format!(
+            "pred map {:?} and gt map {:?} differ in shape",
+            p.shape(),
+            g.shape()
+        )));
+    }
+    let (h, w) = p.dim();
+    let pb: Vec<bool> = p.iter().map(|&v| v != 0).collect();
+    let gb: Vec<bool> = g.iter().map(|&v| v != 0).collect();
+    py.detach(|| tplsd_core::metrics::heatmap::match_pixels(&pb, &gb, w, h, max_dist)).map_err(to_py)
+}
+
 /// The compiled core of tplsd.
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -404,6 +445,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(peaks, m)?)?;
     m.add_function(wrap_pyfunction!(init_runtime, m)?)?;
     m.add_function(wrap_pyfunction!(spec_json, m)?)?;
+    m.add_function(wrap_pyfunction!(rasterize, m)?)?;
+    m.add_function(wrap_pyfunction!(match_pixels, m)?)?;
     m.add_class::<Detector>()?;
     m.add_class::<Evaluator>()?;
     for (name, e) in [

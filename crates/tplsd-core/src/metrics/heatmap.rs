@@ -259,24 +259,47 @@ impl Matching {
 /// One image's matched and drawn pixel counts at every threshold.
 pub(crate) fn image_counts(c: &Checked, cfg: &HeatmapConfig) -> ImageCounts {
     let (w, h) = (c.width.round().max(1.0) as usize, c.height.round().max(1.0) as usize);
-    // Ground-truth pixels: grid of ids.
-    let mut grid = vec![NONE; w * h];
-    let mut n_gt = 0u32;
-    rasterize(&c.gt, w, h, |p, _| {
-        if grid[p] == NONE {
-            grid[p] = n_gt;
-            n_gt += 1;
-        }
-    });
+    let mut gt = vec![false; w * h];
+    rasterize(&c.gt, w, h, |p, _| gt[p] = true);
     // Predicted pixels with the best score of the segments drawn through them.
     let mut best = vec![f64::NEG_INFINITY; w * h];
     rasterize(&c.pred, w, h, |p, k| best[p] = best[p].max(c.scores[k]));
-    let mut pred: Vec<(f64, usize)> =
+    let pred: Vec<(f64, usize)> =
         best.iter().enumerate().filter(|(_, s)| s.is_finite()).map(|(p, &s)| (s, p)).collect();
-    drop(best);
-    pred.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+    count_matches(&gt, pred, w, h, cfg.max_dist, &cfg.thresholds)
+}
 
-    let r = cfg.max_dist * ((w * w + h * h) as f64).sqrt();
+/// The size of a maximum one-to-one matching between the set pixels of two binary maps (row-major,
+/// `w x h`), pairing pixels at most `max_dist * diagonal` apart. What BSDS `correspondPixels`
+/// approximates.
+pub fn match_pixels(pred: &[bool], gt: &[bool], w: usize, h: usize, max_dist: f64) -> Result<usize> {
+    if pred.len() != w * h || gt.len() != w * h {
+        return Err(Error::Shape(format!("maps of {} and {} pixels for a {w}x{h} image", pred.len(), gt.len())));
+    }
+    let p: Vec<(f64, usize)> = pred.iter().enumerate().filter(|(_, v)| **v).map(|(i, _)| (1.0, i)).collect();
+    Ok(count_matches(gt, p, w, h, max_dist, &[0.0]).matched[0])
+}
+
+/// Matched pixels at each threshold: predicted pixels `(score, index)` are added from the highest
+/// threshold down (score > t), and the matching is kept maximum after each addition.
+fn count_matches(
+    gt: &[bool],
+    mut pred: Vec<(f64, usize)>,
+    w: usize,
+    h: usize,
+    max_dist: f64,
+    thresholds: &[f64],
+) -> ImageCounts {
+    let mut grid = vec![NONE; w * h];
+    let mut n_gt = 0u32;
+    for (g, &on) in grid.iter_mut().zip(gt) {
+        if on {
+            *g = n_gt;
+            n_gt += 1;
+        }
+    }
+    pred.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+    let r = max_dist * ((w * w + h * h) as f64).sqrt();
     let ri = r.floor() as i64;
     let mut disk: Vec<(i64, i64)> = Vec::new();
     for dy in -ri..=ri {
@@ -286,16 +309,16 @@ pub(crate) fn image_counts(c: &Checked, cfg: &HeatmapConfig) -> ImageCounts {
             }
         }
     }
+    // Nearest first: the greedy start then pairs close pixels, and few augmentations remain.
     disk.sort_by_key(|&(dx, dy)| (dx * dx + dy * dy, dy, dx));
 
     let mut m = Matching::new(n_gt as usize);
-    let mut order: Vec<usize> = (0..cfg.thresholds.len()).collect();
-    order.sort_by(|&a, &b| cfg.thresholds[b].total_cmp(&cfg.thresholds[a]));
-    let (mut matched, mut drawn) = (vec![0; cfg.thresholds.len()], vec![0; cfg.thresholds.len()]);
+    let mut order: Vec<usize> = (0..thresholds.len()).collect();
+    order.sort_by(|&a, &b| thresholds[b].total_cmp(&thresholds[a]));
+    let (mut matched, mut drawn) = (vec![0; thresholds.len()], vec![0; thresholds.len()]);
     let mut next = 0;
     for &ti in &order {
-        let t = cfg.thresholds[ti];
-        while next < pred.len() && pred[next].0 > t {
+        while next < pred.len() && pred[next].0 > thresholds[ti] {
             let p = pred[next].1;
             let (x, y) = ((p % w) as i64, (p / w) as i64);
             let neighbours = disk.iter().filter_map(|&(dx, dy)| {
