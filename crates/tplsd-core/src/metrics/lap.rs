@@ -129,11 +129,51 @@ pub fn best_match(pred: &[f64; 4], gt: &[[f64; 4]], cfg: &LapConfig) -> Option<(
     best
 }
 
+/// The best-LMS ground truth of each prediction, looking only at ground truth that can score
+/// above 0. LMS > 0 needs the two normals within `eta_theta`, which puts the prediction's line
+/// within `f * tan(eta_theta)` of the ground truth's midpoint and its direction within
+/// `eta_theta` of the ground truth's; and coverage of at least half the ground truth, so the
+/// covered part contains that midpoint. The prediction segment therefore passes within
+/// `f * tan(eta_theta) / cos(eta_theta)` of the midpoint: only midpoints that close are candidates.
+pub fn best_matches(pred: &[[f64; 4]], gt: &[[f64; 4]], cfg: &LapConfig) -> Vec<Option<(usize, f64)>> {
+    let eta = cfg.eta_theta.to_radians();
+    // A little margin over the bound keeps rounding on the safe side.
+    let r = cfg.focal * eta.tan() / eta.cos() * 1.01 + 1e-6;
+    let mids: Vec<[f64; 2]> = gt.iter().map(|g| [(g[0] + g[2]) / 2.0, (g[1] + g[3]) / 2.0]).collect();
+    let mut grid = super::PointGrid::new(&mids, 1, r);
+    let mut cand = Vec::new();
+    pred.iter()
+        .map(|p| {
+            grid.query(p[0].min(p[2]) - r, p[1].min(p[3]) - r, p[0].max(p[2]) + r, p[1].max(p[3]) + r, &mut cand);
+            let mut best: Option<(usize, f64)> = None;
+            for &j in &cand {
+                let (m, g) = (mids[j as usize], &gt[j as usize]);
+                if point_segment_distance(m, p) > r {
+                    continue;
+                }
+                let s = lms(p, g, cfg);
+                if s > best.map_or(0.0, |(_, b)| b) {
+                    best = Some((j as usize, s));
+                }
+            }
+            best
+        })
+        .collect()
+}
+
+fn point_segment_distance(m: [f64; 2], l: &[f64; 4]) -> f64 {
+    let (dx, dy) = (l[2] - l[0], l[3] - l[1]);
+    let len2 = dx * dx + dy * dy;
+    let t = if len2 > 0.0 { (((m[0] - l[0]) * dx + (m[1] - l[1]) * dy) / len2).clamp(0.0, 1.0) } else { 0.0 };
+    ((l[0] + t * dx - m[0]).powi(2) + (l[1] + t * dy - m[1]).powi(2)).sqrt()
+}
+
 /// True-positive flags of one image's predictions (rank order, frame coordinates).
 pub fn image_tp(pred: &[[f64; 4]], gt: &[[f64; 4]], cfg: &LapConfig) -> Vec<bool> {
     let mut used = vec![false; gt.len()];
-    pred.iter()
-        .map(|p| match best_match(p, gt, cfg) {
+    best_matches(pred, gt, cfg)
+        .into_iter()
+        .map(|m| match m {
             Some((j, s)) if s >= cfg.lms_threshold && !used[j] => {
                 used[j] = true;
                 true
@@ -170,5 +210,38 @@ mod tests {
             assert!((lms(&a, &b, &cfg) - s).abs() < 1e-12);
         }
         assert_eq!(lms(&[5.0, 5.0, 5.0, 5.0], &g, &cfg), 0.0);
+    }
+
+    #[test]
+    fn culled_matching_equals_brute_force() {
+        let mut s = 3u64;
+        let mut rnd = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for cfg in [LapConfig::default(), LapConfig { eta_theta: 30.0, focal: 60.0, ..LapConfig::default() }] {
+            for _ in 0..40 {
+                let gt: Vec<[f64; 4]> =
+                    (0..30).map(|_| [rnd() * 128.0, rnd() * 128.0, rnd() * 128.0, rnd() * 128.0]).collect();
+                let mut pred: Vec<[f64; 4]> = gt
+                    .iter()
+                    .map(|g| {
+                        let k = 0.3 + rnd() * 1.2; // partial to longer copies, shifted and tilted
+                        [
+                            g[0] + rnd() * 4.0 - 2.0,
+                            g[1] + rnd() * 4.0 - 2.0,
+                            g[0] + (g[2] - g[0]) * k + rnd() * 6.0 - 3.0,
+                            g[1] + (g[3] - g[1]) * k + rnd() * 6.0 - 3.0,
+                        ]
+                    })
+                    .collect();
+                pred.extend((0..30).map(|_| [rnd() * 128.0, rnd() * 128.0, rnd() * 128.0, rnd() * 128.0]));
+                let fast = best_matches(&pred, &gt, &cfg);
+                for (p, f) in pred.iter().zip(&fast) {
+                    assert_eq!(*f, best_match(p, &gt, &cfg), "{p:?}");
+                }
+                assert!(fast.iter().filter(|m| m.is_some()).count() > 5);
+            }
+        }
     }
 }

@@ -133,19 +133,26 @@ impl PrCurve {
     }
 
     /// Keeps at most `n` points, evenly spaced along the curve (always the last): enough for a
-    /// plot, small in a report.
+    /// plot, small in a report. `n = 0` keeps all.
     pub fn thinned(&self, n: usize) -> PrCurve {
-        let len = self.precision.len();
-        if len <= n || n < 2 {
-            return self.clone();
-        }
-        let idx: Vec<usize> = (0..n).map(|i| i * (len - 1) / (n - 1)).collect();
+        let idx = sample_indices(self.precision.len(), n);
         PrCurve {
             precision: idx.iter().map(|&i| self.precision[i]).collect(),
             recall: idx.iter().map(|&i| self.recall[i]).collect(),
             score: idx.iter().map(|&i| self.score[i]).collect(),
         }
     }
+}
+
+/// `n` indices evenly spaced over `0..len`, first and last included (all when `n` is 0 or >= len).
+fn sample_indices(len: usize, n: usize) -> Vec<usize> {
+    if n == 0 || len <= n {
+        return (0..len).collect();
+    }
+    if n == 1 {
+        return vec![len - 1];
+    }
+    (0..n).map(|i| i * (len - 1) / (n - 1)).collect()
 }
 
 /// All-point interpolated AP (VOC 2010, L-CNN's `metric.ap`): recall `[0, r..., 1]`, precision
@@ -165,34 +172,103 @@ pub fn ap_envelope(recall: &[f64], precision: &[f64]) -> f64 {
     (0..r.len() - 1).filter(|&i| r[i + 1] != r[i]).map(|i| (r[i + 1] - r[i]) * p[i + 1]).sum()
 }
 
-/// Pooled ranking of per-image results: TP flags in the order of descending score, ties by
-/// filename, then by rank within the image. `images` holds `(filename, scores, tp)` with each
-/// image's predictions already in its own rank order.
-fn pooled_curve(images: &[(&str, &[f64], &[bool])], n_gt: usize) -> (Vec<bool>, PrCurve) {
-    let mut order: Vec<(usize, usize)> = Vec::new();
+/// The pooled ranking of all predictions as `(image, rank)` pairs: descending score, ties by
+/// filename, then by rank within the image.
+fn pooled_order(images: &[ImageResult]) -> Vec<(u32, u32)> {
     let mut by_name: Vec<usize> = (0..images.len()).collect();
-    by_name.sort_by(|&a, &b| images[a].0.cmp(images[b].0));
+    by_name.sort_by(|&a, &b| images[a].filename.cmp(&images[b].filename));
+    // Key: the score's bits in descending total order, then the position in (filename, rank)
+    // order. Keys are unique, so the unstable sort is deterministic and equals a stable one.
+    let mut keyed: Vec<(u64, u32, u32)> = Vec::with_capacity(images.iter().map(|r| r.scores.len()).sum());
     for &i in &by_name {
-        order.extend((0..images[i].1.len()).map(|j| (i, j)));
-    }
-    // Stable: equal scores keep the (filename, rank) order built above.
-    order.sort_by(|&(a, i), &(b, j)| images[b].1[j].total_cmp(&images[a].1[i]));
-    let tp: Vec<bool> = order.iter().map(|&(i, j)| images[i].2[j]).collect();
-    let n = n_gt.max(1) as f64;
-    let mut curve = PrCurve::default();
-    let (mut ctp, mut cfp) = (0usize, 0usize);
-    for (k, &(i, j)) in order.iter().enumerate() {
-        if tp[k] {
-            ctp += 1;
-        } else {
-            cfp += 1;
+        for (j, &s) in images[i].scores.iter().enumerate() {
+            let b = s.to_bits();
+            let ordered = if b >> 63 == 1 { !b } else { b | (1 << 63) };
+            keyed.push((!ordered, i as u32, j as u32));
         }
-        let (t, f) = (ctp as f64 / n, cfp as f64 / n);
-        curve.recall.push(t);
-        curve.precision.push(t / (t + f).max(1e-9));
-        curve.score.push(images[i].1[j]);
     }
-    (tp, curve)
+    let mut pos: Vec<(u64, u32)> = keyed.iter().enumerate().map(|(p, k)| (k.0, p as u32)).collect();
+    pos.par_sort_unstable();
+    pos.into_iter().map(|(_, p)| (keyed[p as usize].1, keyed[p as usize].2)).collect()
+}
+
+/// Precision and recall after the first `k + 1` ranked predictions, `ctp` of them true.
+#[inline]
+fn pr_at(ctp: usize, k: usize, n: f64) -> (f64, f64) {
+    let (t, f) = (ctp as f64 / n, (k + 1 - ctp) as f64 / n);
+    (t / (t + f).max(1e-9), t)
+}
+
+/// A pooled ranking's true-positive flags, with the numbers derived from them.
+struct Ranked {
+    tp: Vec<bool>,
+    n_gt: usize,
+}
+
+impl Ranked {
+    fn new(
+        order: &[(u32, u32)],
+        images: &[ImageResult],
+        tp_of: impl Fn(&ImageResult, usize) -> bool,
+        n_gt: usize,
+    ) -> Self {
+        Ranked { tp: order.iter().map(|&(i, j)| tp_of(&images[i as usize], j as usize)).collect(), n_gt }
+    }
+
+    fn true_positives(&self) -> usize {
+        self.tp.iter().filter(|&&t| t).count()
+    }
+
+    /// [`ap_envelope`] of the curve without building it: recall only rises at true positives,
+    /// by `t_k - t_(k-1)`, and there the envelope is the largest precision from `k` on.
+    fn ap(&self) -> f64 {
+        let n = self.n_gt.max(1) as f64;
+        let mut ctp = self.true_positives();
+        let (mut best, mut sum) = (0.0f64, 0.0);
+        for k in (0..self.tp.len()).rev() {
+            let (p, t) = pr_at(ctp, k, n);
+            best = best.max(p);
+            if self.tp[k] {
+                sum += (t - (ctp - 1) as f64 / n) * best;
+                ctp -= 1;
+            }
+        }
+        sum
+    }
+
+    /// The best F-score along the curve.
+    fn best_f(&self) -> f64 {
+        let n = self.n_gt.max(1) as f64;
+        let (mut ctp, mut best) = (0, 0.0f64);
+        for (k, &hit) in self.tp.iter().enumerate() {
+            ctp += hit as usize;
+            let (p, r) = pr_at(ctp, k, n);
+            if p + r > 0.0 {
+                best = best.max(2.0 * p * r / (p + r));
+            }
+        }
+        best
+    }
+
+    /// The curve at `points` evenly spaced ranks (the last included; 0: every rank).
+    fn curve(&self, order: &[(u32, u32)], images: &[ImageResult], points: usize) -> PrCurve {
+        let idx = sample_indices(self.tp.len(), points);
+        let mut next = idx.iter().peekable();
+        let n = self.n_gt.max(1) as f64;
+        let mut c = PrCurve::default();
+        let mut ctp = 0;
+        for (k, &hit) in self.tp.iter().enumerate() {
+            ctp += hit as usize;
+            if next.next_if_eq(&&k).is_some() {
+                let (p, r) = pr_at(ctp, k, n);
+                let (i, j) = order[k];
+                c.precision.push(p);
+                c.recall.push(r);
+                c.score.push(images[i as usize].scores[j as usize]);
+            }
+        }
+        c
+    }
 }
 
 /// Indices of an image's predictions in rank order: descending score, equal scores in input order.
@@ -270,6 +346,88 @@ fn check(s: &Sample) -> Result<Checked> {
     })
 }
 
+/// A uniform grid of points (ground-truth endpoints or midpoints) for candidate look-ups: the
+/// metrics only need the ground truth near a prediction, and exactness is kept by evaluating
+/// every candidate exactly, in ascending index order.
+pub(crate) struct PointGrid {
+    cell: f64,
+    x0: f64,
+    y0: f64,
+    nx: usize,
+    ny: usize,
+    buckets: Vec<Vec<u32>>,
+    stamp: Vec<u32>,
+    round: u32,
+}
+
+impl PointGrid {
+    /// A grid over `points` (id = index / per_id) with square cells of side `cell`.
+    pub(crate) fn new(points: &[[f64; 2]], per_id: usize, cell: f64) -> Self {
+        let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+        for p in points {
+            x0 = x0.min(p[0]);
+            y0 = y0.min(p[1]);
+            x1 = x1.max(p[0]);
+            y1 = y1.max(p[1]);
+        }
+        // Cells are capped (4096 per side); coarser cells only mean more candidates.
+        let cell = cell.max((x1 - x0).max(y1 - y0) / 4096.0).max(1e-9);
+        let (nx, ny) =
+            if points.is_empty() { (1, 1) } else { (((x1 - x0) / cell) as usize + 1, ((y1 - y0) / cell) as usize + 1) };
+        let mut g = PointGrid {
+            cell,
+            x0,
+            y0,
+            nx,
+            ny,
+            buckets: vec![Vec::new(); nx * ny],
+            stamp: vec![0; points.len() / per_id.max(1)],
+            round: 0,
+        };
+        for (i, p) in points.iter().enumerate() {
+            let (cx, cy) = g.cell_of(p[0], p[1]);
+            let id = (i / per_id) as u32;
+            let b = &mut g.buckets[cy * nx + cx];
+            if b.last() != Some(&id) {
+                b.push(id);
+            }
+        }
+        g
+    }
+
+    fn cell_of(&self, x: f64, y: f64) -> (usize, usize) {
+        let cx = ((x - self.x0) / self.cell).floor().clamp(0.0, (self.nx - 1) as f64) as usize;
+        let cy = ((y - self.y0) / self.cell).floor().clamp(0.0, (self.ny - 1) as f64) as usize;
+        (cx, cy)
+    }
+
+    /// Ids with a point in the box `[x0, x1] x [y0, y1]` (and possibly a few more), ascending.
+    pub(crate) fn query(&mut self, x0: f64, y0: f64, x1: f64, y1: f64, out: &mut Vec<u32>) {
+        out.clear();
+        if self.stamp.is_empty() {
+            return;
+        }
+        self.round = self.round.wrapping_add(1);
+        if self.round == 0 {
+            self.stamp.fill(0);
+            self.round = 1;
+        }
+        let (cx0, cy0) = self.cell_of(x0, y0);
+        let (cx1, cy1) = self.cell_of(x1, y1);
+        for cy in cy0..=cy1 {
+            for cx in cx0..=cx1 {
+                for &id in &self.buckets[cy * self.nx + cx] {
+                    if self.stamp[id as usize] != self.round {
+                        self.stamp[id as usize] = self.round;
+                        out.push(id);
+                    }
+                }
+            }
+        }
+        out.sort_unstable();
+    }
+}
+
 /// Rescales lines to the `frame x frame` frame: `x * frame / W`, `y * frame / H`.
 fn to_frame(lines: &[[f64; 4]], w: f64, h: f64, frame: f64) -> Vec<[f64; 4]> {
     let (sx, sy) = (frame / w, frame / h);
@@ -336,7 +494,8 @@ impl Evaluator {
         let (gt_f, pred_f) =
             (to_frame(&c.gt, c.width, c.height, cfg.frame), to_frame(&c.pred, c.width, c.height, cfg.frame));
         let sap_tp = if cfg.metrics.sap {
-            let nearest = sap::nearest(&pred_f, &gt_f);
+            let t_max = cfg.sap.thresholds.iter().copied().fold(0.0, f64::max);
+            let nearest = sap::nearest(&pred_f, &gt_f, t_max);
             cfg.sap.thresholds.iter().map(|&t| sap::tp_at(&nearest, gt_f.len(), t)).collect()
         } else {
             Vec::new()
@@ -385,31 +544,31 @@ impl Evaluator {
             config: cfg.clone(),
             ..Report::default()
         };
+        let order = if cfg.metrics.sap || cfg.metrics.lap { pooled_order(&self.images) } else { Vec::new() };
+        let images = &self.images;
         if cfg.metrics.sap {
-            for (k, &t) in cfg.sap.thresholds.iter().enumerate() {
-                let per: Vec<(&str, &[f64], &[bool])> = self
-                    .images
-                    .iter()
-                    .map(|r| (r.filename.as_str(), r.scores.as_slice(), r.sap_tp[k].as_slice()))
-                    .collect();
-                let (tp, curve) = pooled_curve(&per, n_gt);
-                let ap = 100.0 * ap_envelope(&curve.recall, &curve.precision);
-                let entry = sap::SapResult {
-                    threshold: t,
-                    ap,
-                    f: 100.0 * curve.best_f(),
-                    tp: tp.iter().filter(|&&x| x).count(),
-                    curve,
-                };
-                report.sap.insert(t.round() as u32, entry);
+            let results: Vec<sap::SapResult> = (0..cfg.sap.thresholds.len())
+                .into_par_iter()
+                .map(|k| {
+                    let ranked = Ranked::new(&order, images, |r, j| r.sap_tp[k][j], n_gt);
+                    sap::SapResult {
+                        threshold: cfg.sap.thresholds[k],
+                        ap: 100.0 * ranked.ap(),
+                        f: 100.0 * ranked.best_f(),
+                        tp: ranked.true_positives(),
+                        curve: ranked.curve(&order, images, cfg.curve_points),
+                    }
+                })
+                .collect();
+            for r in results {
+                report.sap.insert(r.threshold.round() as u32, r);
             }
         }
         if cfg.metrics.lap {
-            let per: Vec<(&str, &[f64], &[bool])> =
-                self.images.iter().map(|r| (r.filename.as_str(), r.scores.as_slice(), r.lap_tp.as_slice())).collect();
-            let (tp, curve) = pooled_curve(&per, n_gt);
-            let mut result = lap::summarize(&tp, curve, n_gt);
-            result.curve = thin(result.curve, cfg.curve_points);
+            let ranked = Ranked::new(&order, images, |r, j| r.lap_tp[j], n_gt);
+            // The reference's AP sorts the full precision array, so this one is built whole.
+            let mut result = lap::summarize(&ranked.tp, ranked.curve(&order, images, 0), n_gt);
+            result.curve = ranked.curve(&order, images, cfg.curve_points);
             report.lap = Some(result);
         }
         if cfg.metrics.fh {
@@ -454,10 +613,6 @@ pub struct Report {
     pub warnings: Warnings,
     /// The settings used.
     pub config: EvalConfig,
-}
-
-fn thin(curve: PrCurve, n: usize) -> PrCurve {
-    if n == 0 { curve } else { curve.thinned(n) }
 }
 
 /// Evaluates all samples in one call (in parallel).
