@@ -13,7 +13,8 @@ install:
 
 # torch (CPU use of the PyPI wheel) backs the reference checks and the training package.
 install-test: install
-	$(PIP) install -q "pytest>=7" "hypothesis>=6" "matplotlib>=3.5" torch torchvision onnx onnxscript
+	$(PIP) install -q "pytest>=7" "hypothesis>=6" "matplotlib>=3.5" scipy pyedgeeval line-seg-eval \
+		torch torchvision onnx onnxscript
 
 demo: install
 	tplsd detect $(SHARED)/data/wireframe/images/00031546.png \
@@ -36,3 +37,4 @@ test: install-test lint test-rust test-python
 bench:
 	cargo bench --workspace
 	$(PYTHON) benches/bench_decode.py
+	$(PYTHON) benches/bench_metrics.py

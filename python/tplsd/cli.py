@@ -136,9 +136,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             json.dump(report, f, indent=1)
         print(f"wrote {args.json}", file=sys.stderr)
     if args.plot:
-        from .plot import plot_reports
+        try:
+            from .plot import plot_reports
 
-        plot_reports(report, args.plot)
+            plot_reports(report, args.plot)
+        except ImportError:
+            print("error: --plot needs matplotlib: pip install 'tplsd[eval]'", file=sys.stderr)
+            return 2
         print(f"wrote {args.plot}", file=sys.stderr)
     return 0
 

@@ -137,7 +137,11 @@ def _load_lcnn_npz(path: Path, ground_truth: List[Record]) -> List[Record]:
 
 def _load_york(path: Path) -> List[Record]:
     from PIL import Image
-    from scipy.io import loadmat
+
+    try:
+        from scipy.io import loadmat
+    except ImportError:
+        raise _core.InvalidValueError(f"{path}: reading YorkUrban .mat files needs scipy: pip install 'tplsd[eval]'") from None
 
     mats = sorted(path.rglob("*LinesAndVP.mat"))
     if not mats:
