@@ -87,13 +87,13 @@ def test_detect_function_and_options(mlsd_dir, wireframe):
 
 def test_tiny_and_huge_images(mlsd512):
     assert len(mlsd512(np.zeros((1, 1, 3), np.uint8))) == 0
-    big = np.full((6000, 6000), 200, np.uint8)
-    big[1500:4500, 1500:4500] = 40  # a dark square: four edges
+    big = np.full((20000, 20000), 200, np.uint8)
+    big[5000:15000, 5000:15000] = 40  # a dark square: four edges
     r = mlsd512(big)
     assert len(r) >= 4
     # Every segment runs along one of the square's sides (within 2% of the image).
     def along_a_side(x1, y1, x2, y2):
-        return any(abs(x1 - v) < 120 and abs(x2 - v) < 120 or abs(y1 - v) < 120 and abs(y2 - v) < 120 for v in (1500, 4500))
+        return any(abs(x1 - v) < 400 and abs(x2 - v) < 400 or abs(y1 - v) < 400 and abs(y2 - v) < 400 for v in (5000, 15000))
 
     assert all(along_a_side(*seg) for seg in r.lines.tolist()), r.lines
 
