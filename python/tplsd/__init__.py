@@ -17,7 +17,7 @@ from ._core import (
     TplsdIOError,
     __version__,
 )
-from .decoding import decode, decode_batch, peaks
+from .decoding import decode, decode_batch, encode, peaks
 from .detector import Detection, Detector, default_model_path, detect
 
 __all__ = [
@@ -37,5 +37,6 @@ __all__ = [
     "decode_batch",
     "default_model_path",
     "detect",
+    "encode",
     "peaks",
 ]

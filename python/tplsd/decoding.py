@@ -109,3 +109,29 @@ def decode_batch(
     image. ``options`` are :func:`decode`'s keywords; an unknown one raises ``InvalidValueError``."""
     lines = None if lines is None else _f32(lines, "line")
     return _core.decode_batch(_f32(roots, "root"), _f32(disps, "displacement"), lines, spec, _options(**options))
+
+
+def encode(lines, image_size: Tuple[float, float], map_size: Tuple[int, int] = (320, 320), *, sigma: float = 1.0,
+           window: int = 5) -> dict:
+    """TP-LSD training targets for segments ``lines`` ``(N, 4)`` given in pixels of an image of
+    ``image_size = (width, height)``, on maps of ``map_size = (height, width)``:
+
+    - ``root`` ``(H, W)``: a Gaussian (``sigma`` map pixels, truncated to ``window x window``,
+      peak 1) at each midpoint's nearest pixel;
+    - ``disp`` ``(4, H, W)`` and ``disp_mask`` ``(H, W)``: ``(start - p, end - p)`` on the window
+      around each midpoint (where windows overlap, the higher Gaussian owns the pixel);
+    - ``line`` ``(H, W)``: the segments drawn as 1s (always including each root pixel);
+    - ``segments`` ``(K, 4)``: the segments encoded, in map pixels and canonical endpoint order
+      (a segment whose midpoint falls outside the map is left out).
+
+    :func:`decode` with ``scale=(width / W, height / H)`` inverts it.
+
+    >>> import numpy as np, tplsd
+    >>> t = tplsd.encode(np.array([[40, 80, 120, 80]], np.float32), image_size=(160, 160), map_size=(80, 80))
+    >>> tplsd.decode(t["root"], t["disp"], t["line"], scale=2.0)[0].tolist()
+    [[40.0, 80.0, 120.0, 80.0]]
+    """
+    a = np.asarray(lines, dtype=np.float32).reshape(-1, 4)
+    root, disp, mask, line, segs = _core.encode(a, (float(image_size[0]), float(image_size[1])),
+                                                (int(map_size[0]), int(map_size[1])), float(sigma), int(window))
+    return {"root": root, "disp": disp, "disp_mask": mask, "line": line, "segments": segs}

@@ -2,6 +2,7 @@
 #![deny(missing_docs)]
 
 pub mod decode;
+pub mod encode;
 mod error;
 pub mod infer;
 pub mod metrics;

@@ -436,11 +436,42 @@ fn match_pixels(
     py.detach(|| tplsd_core::metrics::heatmap::match_pixels(&pb, &gb, w, h, max_dist)).map_err(to_py)
 }
 
+/// encode(lines (N, 4) float32 in image pixels, image_size (w, h), map_size (h, w), sigma, window)
+/// -> (root, disp, disp_mask, line, segments (K, 4)): TP-LSD training targets.
+#[pyfunction]
+#[pyo3(signature = (lines, image_size, map_size, sigma=1.0, window=5))]
+#[allow(clippy::type_complexity)]
+fn encode<'py>(
+    py: Python<'py>,
+    lines: PyReadonlyArray2<'py, f32>,
+    image_size: (f32, f32),
+    map_size: (usize, usize),
+    sigma: f32,
+    window: usize,
+) -> PyResult<(
+    Bound<'py, PyArray2<f32>>,
+    Bound<'py, numpy::PyArray3<f32>>,
+    Bound<'py, PyArray2<f32>>,
+    Bound<'py, PyArray2<f32>>,
+    Bound<'py, PyArray2<f32>>,
+)> {
+    let v = lines.as_array();
+    if v.ncols() != 4 && v.nrows() > 0 {
+        return Err(ShapeError::new_err(format!("lines have shape {:?}; expected (N, 4)", v.shape())));
+    }
+    let l: Vec<[f32; 4]> = v.rows().into_iter().map(|r| [r[0], r[1], r[2], r[3]]).collect();
+    let cfg = tplsd_core::encode::EncodeConfig { map_size: [map_size.0, map_size.1], sigma, window };
+    let t = py.detach(|| tplsd_core::encode::encode(&l, [image_size.0, image_size.1], &cfg)).map_err(to_py)?;
+    let (segs, _) = segments_to_numpy(py, &t.segments);
+    Ok((t.root.into_pyarray(py), t.disp.into_pyarray(py), t.disp_mask.into_pyarray(py), t.line.into_pyarray(py), segs))
+}
+
 /// The compiled core of tplsd.
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let py = m.py();
     m.add_function(wrap_pyfunction!(decode, m)?)?;
+    m.add_function(wrap_pyfunction!(encode, m)?)?;
     m.add_function(wrap_pyfunction!(decode_batch, m)?)?;
     m.add_function(wrap_pyfunction!(peaks, m)?)?;
     m.add_function(wrap_pyfunction!(init_runtime, m)?)?;

@@ -1,0 +1,186 @@
+//! Training targets from ground-truth segments, TP-LSD's tri-point encoding (the paper, section 3):
+//!
+//! - root map: each midpoint marked at its nearest map pixel and smoothed by a Gaussian truncated
+//!   to a `window x window` square, peak 1 (overlapping Gaussians combine by maximum);
+//! - displacement map: `(start - p, end - p)` at every pixel `p` of the window around a midpoint,
+//!   with a mask of those pixels (where windows overlap, the segment whose Gaussian is higher there,
+//!   then the earlier one, owns the pixel);
+//! - line map: the segments drawn on a zero map (1 on the nearest pixel of points every half pixel
+//!   along each segment, and always on its root pixel, which PFM gates by this map).
+//!
+//! Endpoints are put in the canonical order first (start = left-most; vertical: the upper one).
+//! Coordinates follow [`crate::segment`]: a map pixel `(c, r)` sits at map coordinate `(c, r)`, so
+//! [`crate::decode`] with `scale = image size / map size` inverts this encoding.
+
+use ndarray::{Array2, Array3};
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result, Segment};
+
+/// Encoder settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EncodeConfig {
+    /// Map `[height, width]` (TP-LSD: the 320 x 320 input; Lite: 160 x 160).
+    pub map_size: [usize; 2],
+    /// Gaussian sigma in map pixels (1.0).
+    pub sigma: f32,
+    /// Odd window size of the root Gaussian and the displacement targets (5).
+    pub window: usize,
+}
+
+impl Default for EncodeConfig {
+    fn default() -> Self {
+        EncodeConfig { map_size: [320, 320], sigma: 1.0, window: 5 }
+    }
+}
+
+/// The targets of one image.
+#[derive(Clone, Debug)]
+pub struct Targets {
+    /// Root-point map `(H, W)`, values in [0, 1].
+    pub root: Array2<f32>,
+    /// Displacements `(4, H, W)`: `dx_start, dy_start, dx_end, dy_end` in map pixels.
+    pub disp: Array3<f32>,
+    /// 1 where `disp` holds a target, else 0 `(H, W)`.
+    pub disp_mask: Array2<f32>,
+    /// Line segmentation map `(H, W)`, 0 or 1.
+    pub line: Array2<f32>,
+    /// Segments kept (in map coordinates, canonical order); ones whose midpoint falls outside
+    /// the map are dropped.
+    pub segments: Vec<Segment>,
+}
+
+/// Encodes segments given in image pixels of an image `image_size = [width, height]`.
+pub fn encode(lines: &[[f32; 4]], image_size: [f32; 2], cfg: &EncodeConfig) -> Result<Targets> {
+    let [h, w] = cfg.map_size;
+    if h == 0
+        || w == 0
+        || cfg.window == 0
+        || cfg.window.is_multiple_of(2)
+        || !(cfg.sigma > 0.0 && cfg.sigma.is_finite())
+    {
+        return Err(Error::InvalidValue(format!("encoder settings out of range: {cfg:?}")));
+    }
+    if !image_size.iter().all(|v| v.is_finite() && *v > 0.0) {
+        return Err(Error::InvalidValue(format!("image size {image_size:?} is not positive")));
+    }
+    let (sx, sy) = (w as f32 / image_size[0], h as f32 / image_size[1]);
+    let mut root = Array2::<f32>::zeros((h, w));
+    let mut disp = Array3::<f32>::zeros((4, h, w));
+    let mut mask = Array2::<f32>::zeros((h, w));
+    let mut line = Array2::<f32>::zeros((h, w));
+    let mut segments = Vec::with_capacity(lines.len());
+    let r = (cfg.window / 2) as isize;
+    for (i, l) in lines.iter().enumerate() {
+        if !l.iter().all(|v| v.is_finite()) {
+            return Err(Error::NonFinite(format!("line {i} is {l:?}")));
+        }
+        let s = Segment::new(l[0] * sx, l[1] * sy, l[2] * sx, l[3] * sy, 1.0).canonical();
+        let m = s.midpoint();
+        let (cx, cy) = (m.x.round() as isize, m.y.round() as isize);
+        if cx < 0 || cy < 0 || cx >= w as isize || cy >= h as isize {
+            continue;
+        }
+        segments.push(s);
+        for dy in -r..=r {
+            for dx in -r..=r {
+                let (x, y) = (cx + dx, cy + dy);
+                if x < 0 || y < 0 || x >= w as isize || y >= h as isize {
+                    continue;
+                }
+                let (xu, yu) = (x as usize, y as usize);
+                let g = (-((dx * dx + dy * dy) as f32) / (2.0 * cfg.sigma * cfg.sigma)).exp();
+                // A free pixel, or a strictly higher Gaussian: so on equal values the earlier
+                // segment keeps the pixel. (root > 0 only where the mask is set.)
+                if mask[[yu, xu]] == 0.0 || g > root[[yu, xu]] {
+                    let (px, py) = (x as f32, y as f32);
+                    disp[[0, yu, xu]] = s.start.x - px;
+                    disp[[1, yu, xu]] = s.start.y - py;
+                    disp[[2, yu, xu]] = s.end.x - px;
+                    disp[[3, yu, xu]] = s.end.y - py;
+                    mask[[yu, xu]] = 1.0;
+                    root[[yu, xu]] = g;
+                }
+            }
+        }
+        draw_line(&mut line, &s);
+        // The root pixel is on the line, whatever the sampling: PFM gates the root by this map.
+        line[[cy as usize, cx as usize]] = 1.0;
+    }
+    Ok(Targets { root, disp, disp_mask: mask, line, segments })
+}
+
+/// Marks every pixel the segment passes through (samples every half pixel, nearest pixel).
+fn draw_line(map: &mut Array2<f32>, s: &Segment) {
+    let (h, w) = map.dim();
+    let n = (s.length() * 2.0).ceil().max(1.0) as usize;
+    for k in 0..=n {
+        let p = s.start + (s.end - s.start) * (k as f32 / n as f32);
+        let (x, y) = (p.x.round(), p.y.round());
+        if x >= 0.0 && y >= 0.0 && (x as usize) < w && (y as usize) < h {
+            map[[y as usize, x as usize]] = 1.0;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{DecodeConfig, Maps, decode};
+
+    #[test]
+    fn decode_inverts_encode_on_separated_scenes() {
+        let mut s = 11u64;
+        let mut rnd = move || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 11) as f32 / (1u64 << 53) as f32
+        };
+        let cfg = EncodeConfig { map_size: [96, 128], ..EncodeConfig::default() };
+        let image = [512.0f32, 384.0];
+        for _ in 0..30 {
+            // Midpoints at least 3 map pixels apart (checked in map coordinates).
+            let mut lines: Vec<[f32; 4]> = Vec::new();
+            let mut mids: Vec<(f32, f32)> = Vec::new();
+            while lines.len() < 40 {
+                let (mx, my) = (8.0 + rnd() * 112.0, 8.0 + rnd() * 80.0);
+                if mids.iter().any(|&(a, b)| (a - mx).hypot(b - my) < 3.0) {
+                    continue;
+                }
+                let (a, half) = (rnd() * std::f32::consts::PI, 2.0 + rnd() * 6.0);
+                let (dx, dy) = (half * a.cos(), half * a.sin());
+                mids.push((mx, my));
+                lines.push([(mx - dx) * 4.0, (my - dy) * 4.0, (mx + dx) * 4.0, (my + dy) * 4.0]);
+            }
+            let t = encode(&lines, image, &cfg).unwrap();
+            assert_eq!(t.segments.len(), lines.len());
+            let maps = Maps::new(t.root.view(), t.disp.view(), Some(t.line.view())).unwrap();
+            let dc = DecodeConfig { threshold: 0.5, scale: [4.0, 4.0], ..DecodeConfig::tplsd() };
+            let got = decode(&maps, &dc).unwrap();
+            assert_eq!(got.len(), lines.len());
+            for l in &lines {
+                let want = Segment::new(l[0], l[1], l[2], l[3], 1.0).canonical();
+                let hit = got.iter().any(|g| g.start.distance(want.start) < 0.5 && g.end.distance(want.end) < 0.5);
+                assert!(hit, "segment {l:?} not recovered");
+            }
+        }
+    }
+
+    #[test]
+    fn targets_have_the_documented_values() {
+        let cfg = EncodeConfig { map_size: [16, 16], ..EncodeConfig::default() };
+        let t = encode(&[[12.0, 8.0, 4.0, 8.0]], [16.0, 16.0], &cfg).unwrap();
+        assert_eq!(t.root[[8, 8]], 1.0);
+        assert!((t.root[[8, 9]] - (-0.5f32).exp()).abs() < 1e-6);
+        assert_eq!(t.root[[8, 11]], 0.0); // outside the 5x5 window
+        assert_eq!(t.disp_mask.sum(), 25.0);
+        // Canonical order: the start is the left end.
+        assert_eq!([t.disp[[0, 8, 8]], t.disp[[1, 8, 8]], t.disp[[2, 8, 8]], t.disp[[3, 8, 8]]], [-4.0, 0.0, 4.0, 0.0]);
+        assert_eq!([t.disp[[0, 6, 10]], t.disp[[1, 6, 10]]], [-6.0, 2.0]);
+        assert_eq!(t.line.row(8).iter().filter(|&&v| v == 1.0).count(), 9);
+        assert!(encode(&[[f32::NAN, 0.0, 1.0, 1.0]], [16.0, 16.0], &cfg).is_err());
+        assert!(encode(&[], [16.0, 16.0], &EncodeConfig { window: 4, ..cfg.clone() }).is_err());
+        // A midpoint outside the map is dropped, not wrapped.
+        assert!(encode(&[[20.0, 20.0, 30.0, 30.0]], [16.0, 16.0], &cfg).unwrap().segments.is_empty());
+    }
+}
