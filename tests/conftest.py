@@ -37,3 +37,15 @@ def mlsd512(mlsd_dir):
     import tplsd
 
     return tplsd.Detector(mlsd_dir / "mlsd_tiny_512_maps.onnx", spec="mlsd")
+
+
+def require(module: str):
+    """Import ``module``; a test that needs it skips without it, except in CI, where it fails."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        if os.environ.get("CI"):
+            pytest.fail(f"{module} is not installed; CI installs it (make install-test)")
+        pytest.skip(f"{module} is not installed (pip install torch torchvision onnx onnxscript)")

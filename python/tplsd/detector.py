@@ -146,6 +146,14 @@ class Detector:
         lines, scores = self._det.detect_array(a, opts)
         return Detection(lines, scores, a.shape[1], a.shape[0], image=image)
 
+    def preprocess(self, image: ImageLike) -> np.ndarray:
+        """The input tensor the model gets for ``image`` (Rust preprocessing per the spec)."""
+        if isinstance(image, (str, os.PathLike)):
+            from PIL import Image
+
+            image = Image.open(image)
+        return self._det.preprocess_array(_as_array(image))
+
     def run(self, image: ImageLike) -> Dict[str, np.ndarray]:
         """The model's raw outputs for one image, by output name (after Rust preprocessing)."""
         if isinstance(image, (str, os.PathLike)):

@@ -328,6 +328,16 @@ impl Detector {
         Ok(segments_to_numpy(py, &segs))
     }
 
+    /// preprocess_array(image) -> the model's input tensor for this image.
+    fn preprocess_array<'py>(
+        &self,
+        py: Python<'py>,
+        image: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, numpy::PyArray4<f32>>> {
+        let img = array_to_image(image)?;
+        Ok(py.detach(|| self.inner.preprocess(&img)).into_pyarray(py))
+    }
+
     /// run_array(image) -> dict of the model's raw outputs (numpy arrays).
     fn run_array<'py>(&self, py: Python<'py>, image: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyDict>> {
         let img = array_to_image(image)?;
@@ -466,12 +476,29 @@ fn encode<'py>(
     Ok((t.root.into_pyarray(py), t.disp.into_pyarray(py), t.disp_mask.into_pyarray(py), t.line.into_pyarray(py), segs))
 }
 
+/// preprocess(image, spec, size (h, w)) -> (1, C, H, W) or (1, H, W, C): a spec's input tensor.
+#[pyfunction]
+fn preprocess<'py>(
+    py: Python<'py>,
+    image: &Bound<'py, PyAny>,
+    spec: &str,
+    size: (usize, usize),
+) -> PyResult<Bound<'py, numpy::PyArray4<f32>>> {
+    let spec = ModelSpec::from_name_or_file(spec).map_err(to_py)?;
+    if size.0 == 0 || size.1 == 0 {
+        return Err(ShapeError::new_err(format!("input size {size:?} has no pixels")));
+    }
+    let img = array_to_image(image)?;
+    Ok(py.detach(|| infer::preprocess::to_tensor(&img, &spec, [size.0, size.1])).into_pyarray(py))
+}
+
 /// The compiled core of tplsd.
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let py = m.py();
     m.add_function(wrap_pyfunction!(decode, m)?)?;
     m.add_function(wrap_pyfunction!(encode, m)?)?;
+    m.add_function(wrap_pyfunction!(preprocess, m)?)?;
     m.add_function(wrap_pyfunction!(decode_batch, m)?)?;
     m.add_function(wrap_pyfunction!(peaks, m)?)?;
     m.add_function(wrap_pyfunction!(init_runtime, m)?)?;

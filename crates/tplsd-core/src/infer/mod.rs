@@ -292,6 +292,11 @@ impl Detector {
         self.input_size
     }
 
+    /// The input tensor this detector gives its model for `image` (resized, normalised, laid out).
+    pub fn preprocess(&self, image: &DynamicImage) -> ndarray::Array4<f32> {
+        preprocess::to_tensor(image, &self.spec, self.input_size)
+    }
+
     /// Runs preprocessing and the model; returns every output by name (integer outputs as f32).
     pub fn run(&self, image: &DynamicImage) -> Result<Outputs> {
         if image.width() == 0 || image.height() == 0 {

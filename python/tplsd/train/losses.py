@@ -1,0 +1,44 @@
+"""TP-LSD's losses (the paper, section 3.4): weighted binary cross-entropy for the root and line
+maps, smooth L1 for the displacements on the 5x5 windows around the root points only;
+total = 50 * root + 1 * disp + 20 * line (all weights configurable)."""
+
+from __future__ import annotations
+
+from typing import Dict
+
+import torch
+import torch.nn.functional as F
+
+
+def weighted_bce(pred: torch.Tensor, target: torch.Tensor, max_weight: float = 100.0) -> torch.Tensor:
+    """BCE with the positive term weighted by the negative-to-positive mass ratio of each image
+    (capped at ``max_weight``), so the sparse positives are not drowned out."""
+    pred = pred.clamp(1e-6, 1 - 1e-6)
+    dims = tuple(range(1, target.dim()))
+    pos = target.sum(dims, keepdim=True)
+    neg = (1 - target).sum(dims, keepdim=True)
+    w = (neg / pos.clamp(min=1.0)).clamp(1.0, max_weight)
+    loss = -(w * target * torch.log(pred) + (1 - target) * torch.log(1 - pred))
+    return loss.mean()
+
+
+def displacement_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Smooth L1 over the masked pixels (``mask`` ``(B, 1, H, W)`` or ``(B, H, W)``)."""
+    if mask.dim() == 3:
+        mask = mask[:, None]
+    l = F.smooth_l1_loss(pred, target, reduction="none") * mask
+    return l.sum() / (mask.sum() * pred.shape[1]).clamp(min=1.0)
+
+
+def tplsd_loss(out: Dict[str, torch.Tensor], targets: Dict[str, torch.Tensor], w_root: float = 50.0,
+               w_disp: float = 1.0, w_line: float = 20.0) -> Dict[str, torch.Tensor]:
+    """The total loss and its parts. ``targets`` holds ``root``, ``disp``, ``disp_mask`` and
+    ``line`` batched as :func:`tplsd.encode` makes them (``(B, H, W)`` maps, ``(B, 4, H, W)``)."""
+    root_t, line_t = targets["root"][:, None], targets["line"][:, None]
+    parts = {
+        "root": weighted_bce(out["root"], root_t),
+        "disp": displacement_loss(out["disp"], targets["disp"], targets["disp_mask"]),
+        "line": weighted_bce(out["line"], line_t),
+    }
+    parts["total"] = w_root * parts["root"] + w_disp * parts["disp"] + w_line * parts["line"]
+    return parts

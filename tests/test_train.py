@@ -1,0 +1,141 @@
+"""The training package: networks, losses, export, and a short learning run on CPU."""
+
+import numpy as np
+import pytest
+from PIL import Image, ImageDraw
+
+import tplsd
+import tplsd.metrics as M
+from conftest import require
+from tplsd import _core
+
+torch = require("torch")
+require("torchvision")
+require("onnx")
+
+from tplsd.train.export import export_onnx  # noqa: E402
+from tplsd.train.losses import displacement_loss, tplsd_loss, weighted_bce  # noqa: E402
+from tplsd.train.models import VARIANTS, count_parameters, create_model  # noqa: E402
+
+
+@pytest.mark.parametrize("name", sorted(VARIANTS))
+def test_every_variant_gives_full_resolution_maps(name):
+    m = create_model(name, input_size=64).eval()
+    with torch.no_grad():
+        o = m(torch.rand(2, 3, 64, 64))
+    assert {k: tuple(v.shape) for k, v in o.items()} == {"root": (2, 1, 64, 64), "disp": (2, 4, 64, 64), "line": (2, 1, 64, 64)}
+    assert 0 < float(o["root"].min()) and float(o["root"].max()) < 1
+
+
+@pytest.mark.parametrize("ablation", [dict(lsb=False), dict(fam=False), dict(mcm=False), dict(lsb=False, fam=False, mcm=False)])
+def test_ablations_build_and_run(ablation):
+    full, m = create_model("tiny", input_size=64), create_model("tiny", input_size=64, **ablation)
+    with torch.no_grad():
+        o = m.eval()(torch.rand(1, 3, 64, 64))
+    assert o["disp"].shape == (1, 4, 64, 64)
+    assert count_parameters(m) < count_parameters(full)
+    if not ablation.get("lsb", True):
+        assert torch.all(o["line"] == 1)  # no line branch: PFM passes the root map through
+
+
+def test_losses():
+    t = tplsd.encode(np.array([[10, 10, 40, 20]], np.float32), (64, 64), (64, 64))
+    tg = {k: torch.from_numpy(t[k])[None] for k in ("root", "disp", "disp_mask", "line")}
+    perfect = {"root": tg["root"][:, None].clamp(1e-4, 1 - 1e-4), "disp": tg["disp"].clone(), "line": tg["line"][:, None].clamp(1e-4, 1 - 1e-4)}
+    assert float(displacement_loss(perfect["disp"], tg["disp"], tg["disp_mask"])) == 0.0
+    # Outside the 5x5 windows displacements are free.
+    off = perfect["disp"].clone()
+    off[..., 0, 0] += 100
+    assert float(displacement_loss(off, tg["disp"], tg["disp_mask"])) == 0.0
+    worse = dict(perfect, root=torch.full_like(perfect["root"], 0.5))
+    assert float(tplsd_loss(worse, tg)["total"]) > float(tplsd_loss(perfect, tg)["total"])
+    parts = tplsd_loss(worse, tg, w_root=1, w_disp=0, w_line=0)
+    assert float(parts["total"]) == pytest.approx(float(parts["root"]))
+    # The positive weight keeps sparse positives from being ignored.
+    pred = torch.full((1, 1, 32, 32), 0.01)
+    target = torch.zeros(1, 1, 32, 32)
+    target[0, 0, 5, 5] = 1
+    assert float(weighted_bce(pred, target)) > 3 * float(torch.nn.functional.binary_cross_entropy(pred, target))
+
+
+@pytest.mark.parametrize("name", ["tiny", "lite", "res34"])
+def test_exported_model_runs_from_rust_like_pytorch(name, tmp_path):
+    torch.manual_seed(0)
+    m = create_model(name, input_size=128).eval()
+    spec = export_onnx(m, tmp_path / "m.onnx", family=f"tplsd-{name}")
+    det = tplsd.Detector(tmp_path / "m.onnx")  # everything from the metadata
+    assert det.spec == spec and det.input_size == (128, 128)
+    img = (np.random.default_rng(0).random((100, 150, 3)) * 255).astype(np.uint8)
+    x = det.preprocess(img)
+    with torch.no_grad():
+        o = m(torch.from_numpy(x))
+    r = det.run(img)
+    for k in ("root", "disp", "line"):
+        assert np.abs(o[k].numpy() - r[k]).max() < 1e-4, k
+
+
+S = 96
+
+
+def scenes(n, seed=0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        img = Image.fromarray(rng.normal(128, 12, (S, S, 3)).clip(0, 255).astype(np.uint8))
+        draw, lines = ImageDraw.Draw(img), []
+        while len(lines) < 5:
+            x1, y1, x2, y2 = rng.uniform(8, S - 8, 4)
+            if np.hypot(x2 - x1, y2 - y1) < 15:
+                continue
+            dark = rng.random() < 0.5
+            color = tuple(int(v) for v in rng.integers(0, 80, 3) if dark) or tuple(int(v) for v in rng.integers(180, 255, 3))
+            draw.line([(x1, y1), (x2, y2)], fill=color, width=2)
+            lines.append([x1, y1, x2, y2])
+        out.append((np.asarray(img), np.array(lines, np.float32)))
+    return out
+
+
+def sap10(model, x, data):
+    model.eval()
+    with torch.no_grad():
+        o = model(x)
+    preds = [{"filename": str(i), "lines": l, "scores": s} for i in range(len(data))
+             for l, s in [tplsd.decode(o["root"][i, 0].numpy(), o["disp"][i].numpy(), o["line"][i, 0].numpy(), threshold=0.05)]]
+    gts = [{"filename": str(i), "width": S, "height": S, "lines": l} for i, (_, l) in enumerate(data)]
+    model.train()
+    return M.sap(preds, gts)["sAP10"]
+
+
+def test_tiny_learns_a_few_scenes_and_exports(tmp_path):
+    """Overfits 4 generated scenes on CPU (~2 minutes): loss falls, sAP10 rises far above the
+    untrained model's, and the exported model decodes to the same segments from Rust."""
+    torch.manual_seed(0)
+    data = scenes(4)
+    x = torch.from_numpy(np.concatenate([_core.preprocess(im, "tplsd", (S, S)) for im, _ in data]))
+    tg = [tplsd.encode(l, (S, S), (S, S)) for _, l in data]
+    targets = {k: torch.from_numpy(np.stack([t[k] for t in tg])) for k in ("root", "disp", "disp_mask", "line")}
+    m = create_model("tiny", input_size=S)
+    before = sap10(m, x, data)
+    opt = torch.optim.Adam(m.parameters(), 5e-3)
+    losses = []
+    for _ in range(150):
+        loss = tplsd_loss(m(x), targets)["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    after = sap10(m, x, data)
+    assert losses[-1] < 0.2 * losses[0], (losses[0], losses[-1])
+    assert after > before + 50, (before, after)
+
+    m.eval()
+    export_onnx(m, tmp_path / "tiny.onnx")
+    det = tplsd.Detector(tmp_path / "tiny.onnx")
+    img = data[0][0]
+    with torch.no_grad():
+        o = m(torch.from_numpy(det.preprocess(img)))
+    ours = tplsd.decode(o["root"][0, 0].numpy(), o["disp"][0].numpy(), o["line"][0, 0].numpy())
+    r = det(img)
+    assert len(r) == len(ours[0]) >= 3
+    np.testing.assert_allclose(r.lines, ours[0], atol=1e-3)
+    np.testing.assert_allclose(r.scores, ours[1], atol=1e-5)
