@@ -107,8 +107,9 @@ def sap10(model, x, data):
 
 
 def test_tiny_learns_a_few_scenes_and_exports(tmp_path):
-    """Overfits 4 generated scenes on CPU (~2 minutes): loss falls, sAP10 rises far above the
-    untrained model's, and the exported model decodes to the same segments from Rust."""
+    """Overfits 4 generated scenes on CPU (~3 minutes): loss falls, sAP10 rises far above the
+    untrained model's, and the exported model decodes to the same segments from Rust. The
+    learning rate drops tenfold late, as in the paper's schedule: without it sAP10 oscillates."""
     torch.manual_seed(0)
     data = scenes(4)
     x = torch.from_numpy(np.concatenate([_core.preprocess(im, "tplsd", (S, S)) for im, _ in data]))
@@ -117,12 +118,14 @@ def test_tiny_learns_a_few_scenes_and_exports(tmp_path):
     m = create_model("tiny", input_size=S)
     before = sap10(m, x, data)
     opt = torch.optim.Adam(m.parameters(), 5e-3)
+    sched = torch.optim.lr_scheduler.MultiStepLR(opt, [120], 0.1)
     losses = []
-    for _ in range(150):
+    for _ in range(200):
         loss = tplsd_loss(m(x), targets)["total"]
         opt.zero_grad()
         loss.backward()
         opt.step()
+        sched.step()
         losses.append(float(loss.detach()))
     after = sap10(m, x, data)
     assert losses[-1] < 0.2 * losses[0], (losses[0], losses[-1])
