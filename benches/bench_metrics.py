@@ -24,12 +24,12 @@ import numpy as np
 
 import tplsd.metrics as M
 from tplsd import _core
+from tplsd.cli import LCNN_FH_THRESHOLDS as LCNN_FH
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from reference import lcnn_sap  # noqa: E402
 
 W, H = 640, 480
-LCNN_FH = [0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.97, 0.99, 0.995, 0.999, 0.9995, 0.9999]
 
 
 def _segments(rng, n, lo, hi):

@@ -69,6 +69,10 @@ class Detection:
         return im
 
 
+def _is_path(x) -> bool:
+    return isinstance(x, (str, os.PathLike))
+
+
 def _to_pil(src: ImageLike):
     from PIL import Image
 
@@ -148,19 +152,11 @@ class Detector:
 
     def preprocess(self, image: ImageLike) -> np.ndarray:
         """The input tensor the model gets for ``image`` (Rust preprocessing per the spec)."""
-        if isinstance(image, (str, os.PathLike)):
-            from PIL import Image
-
-            image = Image.open(image)
-        return self._det.preprocess_array(_as_array(image))
+        return self._det.preprocess_array(_as_array(_to_pil(image) if _is_path(image) else image))
 
     def run(self, image: ImageLike) -> Dict[str, np.ndarray]:
         """The model's raw outputs for one image, by output name (after Rust preprocessing)."""
-        if isinstance(image, (str, os.PathLike)):
-            from PIL import Image
-
-            image = Image.open(image)
-        return self._det.run_array(_as_array(image))
+        return self._det.run_array(_as_array(_to_pil(image) if _is_path(image) else image))
 
 
 def default_model_path() -> Optional[Path]:

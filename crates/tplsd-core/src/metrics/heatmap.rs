@@ -20,7 +20,7 @@ use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
 
-use super::{Checked, PrCurve, ap_envelope};
+use super::{Checked, PrCurve, ap_sorted_independently};
 use crate::{Error, Result};
 
 /// FH/APH settings.
@@ -361,13 +361,9 @@ pub(crate) fn summarize(images: &[&ImageCounts], cfg: &HeatmapConfig) -> Heatmap
         curve.precision.push(p);
         curve.recall.push(r);
     }
-    let mut rec = curve.recall.clone();
-    rec.sort_by(f64::total_cmp);
-    let mut prec = curve.precision.clone();
-    prec.sort_by(|a, b| b.total_cmp(a));
     HeatmapResult {
         fh: curve.best_f(),
-        aph: 100.0 * ap_envelope(&rec, &prec),
+        aph: 100.0 * ap_sorted_independently(&curve.recall, &curve.precision),
         curve,
         matched,
         pred_pixels,

@@ -14,7 +14,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{PrCurve, ap_envelope};
+use super::{PrCurve, ap_envelope, ap_sorted_independently};
 use crate::{Error, Result};
 
 /// LAP settings (the reference's values by default).
@@ -186,12 +186,15 @@ pub fn image_tp(pred: &[[f64; 4]], gt: &[[f64; 4]], cfg: &LapConfig) -> Vec<bool
 /// LAP from the pooled true-positive flags and curve.
 pub fn summarize(tp: &[bool], curve: PrCurve, npos: usize) -> LapResult {
     let ap_standard = 100.0 * ap_envelope(&curve.recall, &curve.precision);
-    let mut rec = curve.recall.clone();
-    rec.sort_by(f64::total_cmp);
-    let mut prec = curve.precision.clone();
-    prec.sort_by(|a, b| b.total_cmp(a));
     let ntp = tp.iter().filter(|&&t| t).count();
-    LapResult { ap_reference: 100.0 * ap_envelope(&rec, &prec), ap_standard, tp: ntp, fp: tp.len() - ntp, npos, curve }
+    LapResult {
+        ap_reference: 100.0 * ap_sorted_independently(&curve.recall, &curve.precision),
+        ap_standard,
+        tp: ntp,
+        fp: tp.len() - ntp,
+        npos,
+        curve,
+    }
 }
 
 #[cfg(test)]

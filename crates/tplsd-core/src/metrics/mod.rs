@@ -125,11 +125,7 @@ pub struct PrCurve {
 impl PrCurve {
     /// Best F-score on the curve, `max 2PR / (P + R)` (0 for an empty curve).
     pub fn best_f(&self) -> f64 {
-        self.precision
-            .iter()
-            .zip(&self.recall)
-            .map(|(&p, &r)| if p + r > 0.0 { 2.0 * p * r / (p + r) } else { 0.0 })
-            .fold(0.0, f64::max)
+        self.precision.iter().zip(&self.recall).map(|(&p, &r)| f_score(p, r)).fold(0.0, f64::max)
     }
 
     /// Keeps at most `n` points, evenly spaced along the curve (always the last): enough for a
@@ -153,6 +149,21 @@ fn sample_indices(len: usize, n: usize) -> Vec<usize> {
         return vec![len - 1];
     }
     (0..n).map(|i| i * (len - 1) / (n - 1)).collect()
+}
+
+/// `2PR / (P + R)`, 0 when both are 0.
+fn f_score(p: f64, r: f64) -> f64 {
+    if p + r > 0.0 { 2.0 * p * r / (p + r) } else { 0.0 }
+}
+
+/// [`ap_envelope`] after sorting recall ascending and precision descending independently, as
+/// TP-LSD's LAP and L-CNN's `eval-APH.py` do (the same as [`ap_envelope`] on a monotone curve).
+pub fn ap_sorted_independently(recall: &[f64], precision: &[f64]) -> f64 {
+    let mut rec = recall.to_vec();
+    rec.sort_by(f64::total_cmp);
+    let mut prec = precision.to_vec();
+    prec.sort_by(|a, b| b.total_cmp(a));
+    ap_envelope(&rec, &prec)
 }
 
 /// All-point interpolated AP (VOC 2010, L-CNN's `metric.ap`): recall `[0, r..., 1]`, precision
@@ -243,9 +254,7 @@ impl Ranked {
         for (k, &hit) in self.tp.iter().enumerate() {
             ctp += hit as usize;
             let (p, r) = pr_at(ctp, k, n);
-            if p + r > 0.0 {
-                best = best.max(2.0 * p * r / (p + r));
-            }
+            best = best.max(f_score(p, r));
         }
         best
     }
