@@ -19,12 +19,45 @@ from tplsd.train.models import VARIANTS, count_parameters, create_model  # noqa:
 
 
 @pytest.mark.parametrize("name", sorted(VARIANTS))
-def test_every_variant_gives_full_resolution_maps(name):
+def test_every_variant_gives_maps_at_its_stride(name):
     m = create_model(name, input_size=64).eval()
     with torch.no_grad():
         o = m(torch.rand(2, 3, 64, 64))
-    assert {k: tuple(v.shape) for k, v in o.items()} == {"root": (2, 1, 64, 64), "disp": (2, 4, 64, 64), "line": (2, 1, 64, 64)}
+    s = 64 // m.cfg.stride
+    assert m.cfg.stride == (4 if name == "hg" else 1)
+    assert {k: tuple(v.shape) for k, v in o.items()} == {"root": (2, 1, s, s), "disp": (2, 4, s, s), "line": (2, 1, s, s)}
     assert 0 < float(o["root"].min()) and float(o["root"].max()) < 1
+
+
+def test_fast_deformable_conv_equals_torchvision():
+    """Training uses a grid_sample formulation; eval and export use torchvision's op."""
+    from torchvision.ops import deform_conv2d
+
+    from tplsd.train.models import deform_conv3x3
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 5, 13, 17, generator=g, requires_grad=True)
+    off = (torch.randn(2, 18, 13, 17, generator=g) * 3).requires_grad_()  # reaches outside the image too
+    mask = torch.rand(2, 9, 13, 17, generator=g).requires_grad_()
+    w = torch.randn(4, 5, 3, 3, generator=g, requires_grad=True)
+    ref = deform_conv2d(x, off, w, padding=1, mask=mask)
+    ours = deform_conv3x3(x, off, mask, w)
+    assert float((ref - ours).abs().max().detach()) < 1e-4 * float(ref.abs().max().detach())
+    gr = torch.autograd.grad(ref.square().sum(), [x, off, mask, w])
+    go = torch.autograd.grad(ours.square().sum(), [x, off, mask, w])
+    for name, a, b in zip(["input", "offset", "mask", "weight"], gr, go):
+        err = (a - b).abs() / a.abs().max()
+        # bilinear sampling has no derivative at integer positions; elsewhere they agree
+        assert float((err > 1e-4).float().mean()) < 1e-3, name
+        assert float(err.median()) < 1e-6, name
+    m = create_model("tiny", input_size=32)
+    x = torch.rand(1, 3, 32, 32)
+    with torch.no_grad():
+        train_out = m.train()(x)  # batch-norm statistics differ between modes; compare the heads' deform path
+        d = m.disp_head[0][0]
+        feat = torch.rand(1, d.conv.in_channels, 16, 16)
+        assert torch.allclose(d.train()(feat), d.eval()(feat), atol=1e-5)
+    assert train_out["disp"].shape == (1, 4, 32, 32)
 
 
 @pytest.mark.parametrize("ablation", [dict(lsb=False), dict(fam=False), dict(mcm=False), dict(lsb=False, fam=False, mcm=False)])

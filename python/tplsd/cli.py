@@ -147,6 +147,82 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _need_torch(command: str) -> bool:
+    try:
+        import torch  # noqa: F401
+        import torchvision  # noqa: F401
+    except ImportError as e:
+        print(f"tplsd {command}: needs the training extra ({e.name} is missing): pip install 'tplsd[train]'",
+              file=sys.stderr)
+        return False
+    return True
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    if not _need_torch("train"):
+        return 2
+    from .train.trainer import load_config, train
+
+    overrides = list(args.set or [])
+    for flag, key in ((args.data, "data.train"), (args.images, "data.train_images"), (args.val, "data.val"),
+                      (args.val_images, "data.val_images")):
+        if flag is not None:
+            overrides.append(f"{key}={json.dumps(flag)}")
+    try:
+        cfg = load_config(args.config, overrides)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"tplsd train: {e}", file=sys.stderr)
+        return 2
+    resume = args.resume
+    if resume == "auto":
+        last = Path(args.out) / "last.pt"
+        resume = last if last.exists() else None
+    if resume is not None and not Path(resume).exists():
+        print(f"tplsd train: --resume {resume}: no such checkpoint", file=sys.stderr)
+        return 2
+    metrics = train(cfg, args.out, resume)
+    if metrics:
+        print(json.dumps(metrics))
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    if not _need_torch("export"):
+        return 2
+    from .train.export import export_onnx
+    from .train.trainer import load_checkpoint
+
+    try:
+        model, cfg = load_checkpoint(args.checkpoint)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"tplsd export: {e}", file=sys.stderr)
+        return 2
+    if args.input_size:
+        model.cfg.input_size = int(args.input_size)
+    decode = {k: v for k, v in (("threshold", args.threshold), ("min_length", args.min_length)) if v is not None}
+    spec = export_onnx(model, args.output, family=args.family or f"tplsd-{cfg['model']['name']}", decode=decode,
+                       dynamic=args.dynamic)
+    print(f"wrote {args.output} ({Path(args.output).stat().st_size / 1e6:.1f} MB, input {spec['input_size']})",
+          file=sys.stderr)
+    return 0
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from .synth import KINDS, write_dataset
+
+    kinds = args.kind.split(",") if args.kind else None
+    bad = [k for k in kinds or [] if k not in KINDS]
+    if bad:
+        print(f"tplsd synth: unknown kind {bad[0]!r}; choose from {', '.join(KINDS)}", file=sys.stderr)
+        return 2
+    if args.count < 1 or args.size < 16:
+        print("tplsd synth: --count must be at least 1 and --size at least 16", file=sys.stderr)
+        return 2
+    path = write_dataset(args.out, args.count, args.size, seed=args.seed, split=args.split, kinds=kinds)
+    print(f"wrote {args.count} images to {Path(args.out) / 'images'} and their lines to {path}", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -188,6 +264,47 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", metavar="REPORT.json", help="write the full report")
     e.add_argument("--plot", metavar="PR.png", help="draw the precision-recall curves")
     e.set_defaults(func=_cmd_eval)
+
+    t = sub.add_parser("train", help="train a TP-LSD model (needs tplsd[train])",
+                       description="Train a TP-LSD network. CONFIG is a TOML file or a bundled config "
+                                   "(default, lite, res34, hg, tiny). Multi-GPU or multi-node: run under "
+                                   "torchrun, e.g. torchrun --nproc_per_node 4 -m tplsd train --config lite ...")
+    t.add_argument("--config", required=True, help="TOML config file or bundled config name")
+    t.add_argument("--data", help="training annotations (Wireframe/HAWP JSON, tplsd synth JSON, YorkUrban "
+                                  "folder) or 'synth' (sets data.train)")
+    t.add_argument("--images", help="image folder for --data (default: 'images' beside it)")
+    t.add_argument("--val", help="validation annotations, 'synth', or '' for none (sets data.val)")
+    t.add_argument("--val-images", help="image folder for --val")
+    t.add_argument("--out", default="runs/train", help="run directory: checkpoints, log.jsonl, tb/ (default runs/train)")
+    t.add_argument("--resume", metavar="CKPT", help="continue from a checkpoint; 'auto': OUT/last.pt if it exists")
+    t.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override a config value (repeatable), e.g. --set optim.epochs=10")
+    t.set_defaults(func=_cmd_train)
+
+    x = sub.add_parser("export", help="export a training checkpoint to ONNX (needs tplsd[train])",
+                       description="Export a checkpoint to ONNX (opset 19, standard DeformConv) with its model "
+                                   "spec in the metadata, so tplsd detect --model OUT.onnx needs no other flag.")
+    x.add_argument("checkpoint", help="checkpoint written by tplsd train (last.pt or best.pt)")
+    x.add_argument("output", help="ONNX file to write")
+    x.add_argument("--input-size", type=int, help="input size (default: the training size)")
+    x.add_argument("--threshold", type=float, help="default score threshold stored in the spec")
+    x.add_argument("--min-length", type=float, help="default minimum length (map pixels) stored in the spec")
+    x.add_argument("--family", help="model family name stored in the spec (default tplsd-<variant>)")
+    x.add_argument("--dynamic", action="store_true", help="dynamic batch and input size in the graph "
+                                                          "(the spec still names one input size)")
+    x.set_defaults(func=_cmd_export)
+
+    y = sub.add_parser("synth", help="render synthetic scenes with line ground truth",
+                       description="Render synthetic man-made scenes with exact, occlusion-aware line ground truth: "
+                                   "OUT/images/*.png and OUT/SPLIT.json in the Wireframe (L-CNN) layout, readable by "
+                                   "tplsd train --data and tplsd eval --gt.")
+    y.add_argument("--out", required=True, help="output folder")
+    y.add_argument("--count", type=int, required=True, help="number of scenes")
+    y.add_argument("--size", type=int, default=320, help="image width and height (default 320)")
+    y.add_argument("--seed", type=int, default=0, help="first scene number; scene k is always the same (default 0)")
+    y.add_argument("--split", default="train", help="name of the JSON file (default train)")
+    y.add_argument("--kind", help="comma list of room, corridor, facade, shapes (default: a mix)")
+    y.set_defaults(func=_cmd_synth)
     return p
 
 

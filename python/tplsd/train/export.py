@@ -34,18 +34,23 @@ def model_spec(model, family: Optional[str] = None, decode: Optional[dict] = Non
     return spec
 
 
-def export_onnx(model, path: os.PathLike, *, family: Optional[str] = None, decode: Optional[dict] = None) -> dict:
+def export_onnx(model, path: os.PathLike, *, family: Optional[str] = None, decode: Optional[dict] = None,
+                dynamic: bool = False) -> dict:
     """Export ``model`` (opset 19, torchvision's deformable conv as the standard ``DeformConv``
-    op) to ``path`` at its input size, batch 1, and store its spec under the metadata key
-    ``tplsd_spec``. Returns the spec."""
+    op) to ``path`` at its input size, batch 1 (``dynamic``: any batch and input size), and store
+    its spec under the metadata key ``tplsd_spec``. Returns the spec."""
     import onnx
 
     model = model.eval()
     s = model.cfg.input_size
     x = torch.zeros(1, 3, s, s)
+    shapes = None
+    if dynamic:
+        d = torch.export.Dim
+        shapes = {"image": {0: d("batch", max=1024), 2: d("height", min=32, max=4096), 3: d("width", min=32, max=4096)}}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        torch.onnx.export(_Outputs(model), (x,), os.fspath(path), opset_version=19, dynamo=True,
+        torch.onnx.export(_Outputs(model), (x,), os.fspath(path), opset_version=19, dynamo=True, dynamic_shapes=shapes,
                           input_names=["image"], output_names=["root", "disp", "line"], verbose=False)
     spec = model_spec(model, family, decode)
     m = onnx.load(os.fspath(path))

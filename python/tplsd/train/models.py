@@ -13,12 +13,13 @@ The published architecture (TP-LSD-Res34 at 320, ECCV 2020), from the authors' d
 
 Variants (:func:`create_model`): ``res34`` (heads at full resolution), ``lite`` (three decoder
 blocks, heads at half resolution, root and line maps upsampled, displacements by a stride-2
-transposed conv), and ``tiny``, a compact network of our own for CPUs (narrow ResNet18-style
-encoder, ``lite`` heads). Ablation switches: ``lsb``, ``fam``, ``mcm`` (the paper's Table 2 rows);
+transposed conv), ``hg`` (two-stack hourglass with 128 features and depth 4 at 512 input; heads
+and outputs at 1/4 resolution; one supervised output, no intermediate supervision), and ``tiny``,
+a compact network of our own for CPUs (narrow ResNet18-style encoder, ``lite`` heads). Ablation switches: ``lsb``, ``fam``, ``mcm`` (the paper's Table 2 rows);
 PFM's alpha is a decoding setting.
 
-Outputs: ``{"root": (B, 1, H, W) in (0, 1), "disp": (B, 4, H, W) in output-map pixels,
-"line": (B, 1, H, W) in (0, 1)}``.
+Outputs: ``{"root": (B, 1, h, w) in (0, 1), "disp": (B, 4, h, w) in output-map pixels,
+"line": (B, 1, h, w) in (0, 1)}`` with ``(h, w)`` the input size divided by ``cfg.stride``.
 """
 
 from __future__ import annotations
@@ -94,7 +95,30 @@ class Deformable(nn.Module):
 
     def forward(self, x):
         o = self.offset(x)
-        return self.conv(x, o[:, :18], torch.sigmoid(o[:, 18:]))
+        offset, mask = o[:, :18], torch.sigmoid(o[:, 18:])
+        if self.training:  # same function, ~7x faster backward on CPU than torchvision's kernel
+            return deform_conv3x3(x, offset, mask, self.conv.weight)
+        return self.conv(x, offset, mask)
+
+
+def deform_conv3x3(x, offset, mask, weight):
+    """Modulated 3x3 deformable convolution (stride 1, padding 1) built from ``grid_sample``;
+    equal to ``torchvision.ops.deform_conv2d`` (offsets ``(dy, dx)`` per tap, row-major taps, zero
+    outside the image) up to float rounding, except on the measure-zero set of integer sampling
+    positions where bilinear interpolation has no derivative."""
+    b, c, h, w = x.shape
+    ys = torch.arange(h, dtype=x.dtype, device=x.device).view(1, h, 1)
+    xs = torch.arange(w, dtype=x.dtype, device=x.device).view(1, 1, w)
+    sy, sx = 2 / max(h - 1, 1), 2 / max(w - 1, 1)
+    taps = []
+    for k in range(9):
+        i, j = divmod(k, 3)
+        py = ys + (i - 1) + offset[:, 2 * k]
+        px = xs + (j - 1) + offset[:, 2 * k + 1]
+        grid = torch.stack([px * sx - 1, py * sy - 1], -1)
+        taps.append(F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=True) * mask[:, k:k + 1])
+    cols = torch.stack(taps, 2).reshape(b, c * 9, h, w)
+    return F.conv2d(cols, weight.reshape(weight.shape[0], c * 9, 1, 1))
 
 
 def _prob(x):
@@ -115,29 +139,92 @@ class ModelConfig:
     fam: bool = True  # feature attention: line (and root) maps fed back
     mcm: bool = True  # deformable + dilated convs in the root head (else plain 3x3 convs)
     input_size: int = 320
+    arch: str = "unet"  # "unet" (ResNet encoder + decoder) or "hourglass"
+    stacks: int = 2  # hourglass only
+    depth: int = 4  # hourglass only
+
+    @property
+    def stride(self) -> int:
+        """Input pixels per output-map pixel: 1, except 4 for the hourglass."""
+        return 4 if self.arch == "hourglass" else 1
 
 
 VARIANTS: Dict[str, ModelConfig] = {
     "res34": ModelConfig(widths=[64, 128, 256, 512], blocks=[3, 4, 6, 3], decoder=[256, 128, 64, 64]),
     "lite": ModelConfig(widths=[64, 128, 256, 512], blocks=[3, 4, 6, 3], decoder=[256, 128, 64], full_res=False),
+    "hg": ModelConfig(widths=[], blocks=[], stem=64, decoder=[128], full_res=True, head=128, input_size=512,
+                      arch="hourglass"),
     "tiny": ModelConfig(widths=[24, 48, 96, 192], blocks=[1, 1, 2, 1], stem=16, decoder=[96, 48, 32], full_res=False,
                         head=32),
 }
+
+
+class Residual(nn.Module):
+    """The hourglass's bottleneck residual module (Newell et al.), pre-activation."""
+
+    def __init__(self, cin: int, cout: int):
+        super().__init__()
+        mid = cout // 2
+        self.body = nn.Sequential(nn.BatchNorm2d(cin), nn.ReLU(inplace=True), nn.Conv2d(cin, mid, 1),
+                                  nn.BatchNorm2d(mid), nn.ReLU(inplace=True), nn.Conv2d(mid, mid, 3, 1, 1),
+                                  nn.BatchNorm2d(mid), nn.ReLU(inplace=True), nn.Conv2d(mid, cout, 1))
+        self.skip = nn.Identity() if cin == cout else nn.Conv2d(cin, cout, 1)
+
+    def forward(self, x):
+        return self.body(x) + self.skip(x)
+
+
+class Hourglass(nn.Module):
+    def __init__(self, depth: int, c: int):
+        super().__init__()
+        self.up = Residual(c, c)
+        self.down = Residual(c, c)
+        self.inner = Hourglass(depth - 1, c) if depth > 1 else Residual(c, c)
+        self.out = Residual(c, c)
+
+    def forward(self, x):
+        low = self.out(self.inner(self.down(F.max_pool2d(x, 2))))
+        return self.up(x) + F.interpolate(low, size=x.shape[-2:], mode="nearest")
+
+
+class StackedHourglass(nn.Module):
+    """The TP-LSD-HG backbone: 7x7/2 stem, residuals and a max-pool to 1/4 resolution, then
+    ``stacks`` hourglasses of ``depth`` with the usual re-injection between stacks."""
+
+    def __init__(self, c: int, stacks: int, depth: int):
+        super().__init__()
+        self.stem = nn.Sequential(nn.Conv2d(3, 64, 7, 2, 3), nn.BatchNorm2d(64), nn.ReLU(inplace=True),
+                                  Residual(64, c), nn.MaxPool2d(2), Residual(c, c), Residual(c, c))
+        self.hgs = nn.ModuleList([Hourglass(depth, c) for _ in range(stacks)])
+        self.post = nn.ModuleList([nn.Sequential(Residual(c, c), conv_bn_relu(c, c, 1)) for _ in range(stacks)])
+        self.merge = nn.ModuleList([nn.Conv2d(c, c, 1) for _ in range(stacks - 1)])
+
+    def forward(self, x):
+        x = self.stem(x)
+        for i, hg in enumerate(self.hgs):
+            y = self.post[i](hg(x))
+            if i < len(self.merge):
+                x = x + self.merge[i](y)
+        return y
 
 
 class TPLSD(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
-        self.encoder = Encoder(cfg.widths, cfg.blocks, cfg.stem)
-        ch = self.encoder.channels  # [stem, w1, w2, w3, w4]
-        n = len(cfg.decoder)
-        blocks, deep = [], ch[4]
-        for i in range(n):
-            skip = ch[3 - i]
-            blocks.append(DecoderBlock(deep, skip, cfg.decoder[i]))
-            deep = cfg.decoder[i]
-        self.decoder = nn.ModuleList(blocks)
+        if cfg.arch == "hourglass":
+            self.encoder, self.decoder = StackedHourglass(cfg.decoder[0], cfg.stacks, cfg.depth), None
+            deep = cfg.decoder[0]
+        elif cfg.arch == "unet":
+            self.encoder = Encoder(cfg.widths, cfg.blocks, cfg.stem)
+            ch = self.encoder.channels  # [stem, w1, w2, w3, w4]
+            blocks, deep = [], ch[4]
+            for i in range(len(cfg.decoder)):
+                blocks.append(DecoderBlock(deep, ch[3 - i], cfg.decoder[i]))
+                deep = cfg.decoder[i]
+            self.decoder = nn.ModuleList(blocks)
+        else:
+            raise ValueError(f"unknown arch {cfg.arch!r}; choose 'unet' or 'hourglass'")
         c, h = deep, cfg.head
         if cfg.lsb:
             self.line_head = nn.Sequential(conv_bn_relu(c, h), nn.Conv2d(h, 1, 3, 1, 1))
@@ -152,13 +239,16 @@ class TPLSD(nn.Module):
         cd = c + (1 if cfg.fam else 0)
         self.disp_head = nn.Sequential(nn.Sequential(Deformable(cd, h), nn.BatchNorm2d(h), nn.ReLU(inplace=True)),
                                        conv_bn_relu(h, h), conv_bn_relu(h, h), nn.Conv2d(h, 4, 1))
-        self.up_disp = None if cfg.full_res else nn.ConvTranspose2d(4, 4, 2, 2)
+        self.up_disp = None if cfg.full_res else nn.ConvTranspose2d(4, 4, 2, 2)  # hourglass: maps stay at 1/4
 
     def forward(self, x) -> Dict[str, torch.Tensor]:
-        f = self.encoder(x)
-        y = f[4]
-        for i, block in enumerate(self.decoder):
-            y = block(y, f[3 - i])
+        if self.decoder is None:
+            y = self.encoder(x)
+        else:
+            f = self.encoder(x)
+            y = f[4]
+            for i, block in enumerate(self.decoder):
+                y = block(y, f[3 - i])
         line = _prob(self.line_head(y)) if self.cfg.lsb else None
         feat = torch.cat([y, torch.tanh(self.fam1(line))], 1) if self.fam1 is not None else y
         root = _prob(self.root_head(feat))
@@ -179,7 +269,7 @@ class TPLSD(nn.Module):
 
 
 def create_model(name: str = "tiny", **overrides) -> TPLSD:
-    """A TP-LSD network: ``res34``, ``lite`` or ``tiny``; keywords override :class:`ModelConfig`
+    """A TP-LSD network: ``res34``, ``lite``, ``hg`` or ``tiny``; keywords override :class:`ModelConfig`
     fields (``lsb=False``, ``fam=False``, ``mcm=False`` for the ablations)."""
     if name not in VARIANTS:
         raise ValueError(f"unknown model {name!r}; choose from {sorted(VARIANTS)}")

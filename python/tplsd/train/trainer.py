@@ -1,0 +1,370 @@
+"""The training loop behind ``tplsd train``.
+
+One process trains on the CPU or one GPU; under ``torchrun`` each process takes its share of every
+batch list (DistributedDataParallel; NCCL on GPUs, gloo on CPUs). A run is described by a config
+file (TOML; see ``tplsd/train/configs/``) whose values can be overridden on the command line.
+
+The run directory gets:
+
+- ``last.pt`` (every ``run.checkpoint_every`` steps and at each epoch end) and ``best.pt`` (best
+  validation sAP10): model, optimiser, schedule, AMP scaler, position in the epoch and the config,
+  so ``--resume`` continues exactly where it stopped;
+- ``log.jsonl``: one JSON object per logged step and per validation;
+- ``tb/``: TensorBoard scalars (when ``tensorboard`` is installed);
+- ``config.toml``: the resolved config.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from .. import metrics as M
+from ..decoding import decode_batch
+from .data import Augment, EpochSampler, LineDataset, SynthDataset, collate
+from .losses import tplsd_loss
+from .models import create_model
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+CONFIG_DIR = Path(__file__).parent / "configs"
+
+#: Every setting and its default; a config file overrides some of them.
+DEFAULTS: Dict[str, Dict[str, Any]] = {
+    "model": {"name": "tiny", "input_size": 320, "options": {}},
+    "data": {
+        "train": "synth",  # "synth", or annotations readable by tplsd.io.load_ground_truth
+        "train_images": "",  # image folder for the annotations (default: beside them)
+        "synth_length": 2000,  # synthetic scenes per epoch (new scenes every epoch)
+        "render_size": 0,  # synthetic render size (0: the input size)
+        "val": "synth",  # "synth", annotations, or "" for no validation
+        "val_images": "",
+        "val_length": 100,  # held-out synthetic scenes (seeds from val_seed on)
+        "val_seed": 1_000_000_000,
+    },
+    "augment": {"hflip": 0.5, "vflip": 0.5, "rot90": False, "rotate": 0.0, "scale": [1.0, 1.0], "min_length": 4.0},
+    "optim": {"lr": 1e-3, "weight_decay": 0.0, "epochs": 400, "milestones": [150, 250, 350], "gamma": 0.1,
+              "batch_size": 8, "grad_clip": 0.0},
+    "loss": {"root": 50.0, "disp": 1.0, "line": 20.0},
+    "run": {"seed": 0, "workers": 2, "threads": 0, "amp": True, "log_every": 20, "checkpoint_every": 200,
+            "val_every": 10, "device": "auto", "max_steps": 0},  # max_steps: stop (resumably) after N steps
+    "decode": {"threshold": 0.01, "alpha": 0.5},
+}
+
+
+def load_config(config: Optional[str] = None, overrides: Sequence[str] = ()) -> Dict[str, Any]:
+    """The defaults, updated from ``config`` (a TOML path, or the name of a bundled config such
+    as ``lite``), then from ``overrides`` ``["optim.epochs=2", ...]`` (values parsed as TOML)."""
+    cfg = copy.deepcopy(DEFAULTS)
+    if config:
+        path = Path(config)
+        if not path.exists() and (CONFIG_DIR / f"{config}.toml").exists():
+            path = CONFIG_DIR / f"{config}.toml"
+        if not path.exists():
+            names = sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+            raise FileNotFoundError(f"config {config!r} is neither a file nor a bundled config ({', '.join(names)})")
+        try:
+            data = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"{path}: invalid TOML: {e}") from None
+        _merge(cfg, data, str(path))
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep or "." not in key:
+            raise ValueError(f"override {item!r}: expected SECTION.KEY=VALUE, e.g. optim.epochs=10")
+        try:
+            parsed = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            parsed = value  # a bare string
+        section, _, name = key.partition(".")
+        node: Dict[str, Any] = {section: {}}
+        cur = node[section]
+        parts = name.split(".")
+        for p in parts[:-1]:
+            cur[p] = {}
+            cur = cur[p]
+        cur[parts[-1]] = parsed
+        _merge(cfg, node, f"override {item!r}")
+    return cfg
+
+
+def _merge(base: Dict[str, Any], new: Dict[str, Any], where: str, prefix: str = "") -> None:
+    for k, v in new.items():
+        if k not in base:
+            raise ValueError(f"{where}: unknown setting {prefix + k!r}; known: {', '.join(sorted(base))}")
+        if isinstance(base[k], dict) and k != "options":
+            if not isinstance(v, dict):
+                raise ValueError(f"{where}: {prefix + k!r} must be a table")
+            _merge(base[k], v, where, prefix + k + ".")
+        elif k == "options":
+            base[k] = {**base[k], **v}
+        else:
+            base[k] = v
+
+
+def dump_config(cfg: Dict[str, Any]) -> str:
+    """TOML text of a config (the subset of TOML the configs use)."""
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + " }"
+        return repr(v)
+    out = []
+    for section, table in cfg.items():
+        out.append(f"[{section}]")
+        out += [f"{k} = {value(v)}" for k, v in table.items()]
+        out.append("")
+    return "\n".join(out)
+
+
+def build_model(cfg: Dict[str, Any]):
+    return create_model(cfg["model"]["name"], input_size=int(cfg["model"]["input_size"]), **cfg["model"]["options"])
+
+
+def _dataset(cfg, which: str, seed: int, stride: int):
+    d, size = cfg["data"], int(cfg["model"]["input_size"])
+    source = d[which]
+    aug = Augment(**{**cfg["augment"], "scale": tuple(cfg["augment"]["scale"])}) if which == "train" else None
+    render = int(d["render_size"]) or None
+    if source == "synth":
+        if which == "train":
+            return SynthDataset(int(d["synth_length"]), size, seed=seed, render_size=render, augment=aug, map_stride=stride)
+        return SynthDataset(int(d["val_length"]), size, seed=int(d["val_seed"]), fixed=True, render_size=render,
+                            map_stride=stride)
+    return LineDataset(source, d[f"{which}_images"] or None, size, augment=aug, seed=seed, map_stride=stride)
+
+
+def validate(model, dataset, device, cfg, batch_size: int = 8, progress: bool = False) -> Dict[str, Any]:
+    """sAP, LAP and FH of ``model`` on ``dataset`` through the Rust decoder and evaluator."""
+    model.eval()
+    size = int(cfg["model"]["input_size"])
+    ev = M.Evaluator(fh_thresholds=[round(0.1 * i, 1) for i in range(1, 10)])
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, collate_fn=collate, num_workers=0)
+    from tqdm.auto import tqdm
+
+    k = 0
+    with torch.no_grad():
+        for batch in tqdm(loader, desc="validate", leave=False, disable=not progress):
+            o = model(batch["image"].to(device))
+            maps = [o[n].float().cpu().numpy() for n in ("root", "disp", "line")]
+            scale = size / maps[0].shape[-1]
+            dec = decode_batch(maps[0][:, 0], maps[1], maps[2][:, 0], spec="tplsd", scale=scale,
+                               threshold=float(cfg["decode"]["threshold"]), alpha=float(cfg["decode"]["alpha"]))
+            preds, gts = [], []
+            for (lines, scores), gt in zip(dec, batch["lines"]):
+                name = f"{k:06d}"
+                k += 1
+                preds.append({"filename": name, "lines": lines, "scores": scores})
+                gts.append({"filename": name, "width": size, "height": size, "lines": gt})
+            ev.update(preds, gts)
+    model.train()
+    r = ev.summarize()
+    return {key: r[key] for key in ("sAP5", "sAP10", "sAP15", "LAP", "FH", "APH")}
+
+
+class _Log:
+    def __init__(self, out: Path, enabled: bool):
+        self.enabled = enabled
+        self.file = open(out / "log.jsonl", "a") if enabled else None
+        self.tb = None
+        if enabled:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.tb = SummaryWriter(str(out / "tb"))
+            except ImportError:
+                print("tplsd train: tensorboard is not installed; logging to log.jsonl only "
+                      "(pip install tensorboard)", file=sys.stderr)
+
+    def write(self, step: int, kind: str, values: Dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        self.file.write(json.dumps({"step": step, "kind": kind, **values}) + "\n")
+        self.file.flush()
+        if self.tb is not None:
+            for k, v in values.items():
+                if isinstance(v, (int, float)) and math.isfinite(v):
+                    self.tb.add_scalar(f"{kind}/{k}", v, step)
+            self.tb.flush()
+
+    def close(self):
+        if self.file:
+            self.file.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _save(path: Path, state: Dict[str, Any]) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)  # never a half-written checkpoint
+
+
+def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] = None,
+          progress: bool = True) -> Dict[str, Any]:
+    """Train as ``cfg`` says, writing to ``out``; ``resume``: a checkpoint to continue from (its
+    config is used; ``cfg`` may change only ``optim.epochs`` and ``run``). Returns the last
+    validation metrics (empty without validation)."""
+    out = Path(out)
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if resume is not None:
+        ckpt = torch.load(resume, map_location="cpu", weights_only=False)
+        saved = ckpt["config"]
+        saved["optim"]["epochs"], saved["run"] = cfg["optim"]["epochs"], cfg["run"]
+        cfg = saved
+    run = cfg["run"]
+    want = run["device"]
+    cuda = torch.cuda.is_available() and want in ("auto", "cuda")
+    if want == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("run.device = 'cuda' but no CUDA device is available")
+    device = torch.device(f"cuda:{local}" if cuda else "cpu")
+    if cuda:
+        torch.cuda.set_device(device)
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if cuda else "gloo")
+    if int(run["threads"]) > 0:
+        torch.set_num_threads(int(run["threads"]))
+    seed = int(run["seed"])
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    main = rank == 0
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.toml").write_text(dump_config(cfg))
+
+    model = build_model(cfg).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=float(cfg["optim"]["lr"]), weight_decay=float(cfg["optim"]["weight_decay"]))
+    sched = torch.optim.lr_scheduler.MultiStepLR(opt, list(cfg["optim"]["milestones"]), float(cfg["optim"]["gamma"]))
+    amp = bool(run["amp"]) and cuda
+    scaler = torch.amp.GradScaler("cuda", enabled=amp)
+    epoch, pos, step, best = 0, 0, 0, -1.0
+    if resume is not None:
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["scheduler"])
+        scaler.load_state_dict(ckpt["scaler"])
+        epoch, pos, step, best = ckpt["epoch"], ckpt["batch"], ckpt["step"], ckpt.get("best", -1.0)
+        torch.set_rng_state(ckpt["torch_rng"])
+    net = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local] if cuda else None)
+
+    train_set = _dataset(cfg, "train", seed, model.cfg.stride)
+    val_set = _dataset(cfg, "val", seed, model.cfg.stride) if cfg["data"]["val"] and main else None
+    bs = int(cfg["optim"]["batch_size"])
+    sampler = EpochSampler(len(train_set), seed=seed, rank=rank, world=world)
+    batches = len(train_set) // world // bs
+    if batches == 0:
+        raise ValueError(f"{len(train_set)} training images cannot fill one batch of {bs} on each of {world} process(es)")
+    log = _Log(out, main)
+    log.write(step, "start", {"world_size": world, "device": str(device), "parameters": sum(p.numel() for p in model.parameters())})
+    w = cfg["loss"]
+    metrics: Dict[str, Any] = {}
+
+    def state(e, b):
+        return {"config": cfg, "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                "scaler": scaler.state_dict(), "epoch": e, "batch": b, "step": step, "best": best,
+                "torch_rng": torch.get_rng_state()}
+
+    epochs = int(cfg["optim"]["epochs"])
+    from tqdm.auto import tqdm
+
+    try:
+        while epoch < epochs:
+            train_set.set_epoch(epoch)
+            sampler.set_epoch(epoch, pos * bs)
+            loader = torch.utils.data.DataLoader(train_set, batch_size=bs, sampler=sampler, collate_fn=collate, drop_last=True,
+                                                 num_workers=int(run["workers"]), persistent_workers=False)
+            bar = tqdm(loader, total=batches - pos, desc=f"epoch {epoch + 1}/{epochs}", disable=not (progress and main),
+                       dynamic_ncols=True)
+            t0, seen = time.time(), 0
+            for batch in bar:
+                x = batch["image"].to(device, non_blocking=True)
+                tg = {k: batch[k].to(device, non_blocking=True) for k in ("root", "disp", "disp_mask", "line")}
+                with torch.autocast(device.type, dtype=torch.float16, enabled=amp):
+                    o = net(x)
+                parts = tplsd_loss({k: v.float() for k, v in o.items()}, tg, w["root"], w["disp"], w["line"])
+                losses = {k: float(v.detach()) for k, v in parts.items()}
+                if not math.isfinite(losses["total"]):
+                    raise FloatingPointError(f"loss is {losses['total']} at step {step}; lower optim.lr?")
+                opt.zero_grad(set_to_none=True)
+                scaler.scale(parts["total"]).backward()
+                if float(cfg["optim"]["grad_clip"]) > 0:
+                    scaler.unscale_(opt)
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), float(cfg["optim"]["grad_clip"]))
+                scaler.step(opt)
+                scaler.update()
+                step, pos, seen = step + 1, pos + 1, seen + len(x) * world
+                speed = seen / max(time.time() - t0, 1e-9)
+                if main:
+                    bar.set_postfix(loss=f"{losses['total']:.3f}", img_s=f"{speed:.1f}")
+                if step % int(run["log_every"]) == 0:
+                    log.write(step, "train", {**losses, "lr": opt.param_groups[0]["lr"],
+                                              "images_per_s": speed, "epoch": epoch})
+                if main and step % int(run["checkpoint_every"]) == 0:
+                    _save(out / "last.pt", state(epoch, pos))
+                if int(run["max_steps"]) and step >= int(run["max_steps"]):  # a time-boxed job: stop, resumable
+                    if main:
+                        _save(out / "last.pt", state(epoch, pos))
+                    return metrics
+            bar.close()
+            epoch, pos = epoch + 1, 0
+            sched.step()
+            if val_set is not None and (epoch % int(run["val_every"]) == 0 or epoch == epochs):
+                metrics = validate(model, val_set, device, cfg, bs, progress and main)
+                log.write(step, "val", {**metrics, "epoch": epoch})
+                if main:
+                    print(f"epoch {epoch}: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()), file=sys.stderr)
+                if metrics["sAP10"] > best:
+                    best = metrics["sAP10"]
+                    _save(out / "best.pt", state(epoch, 0))
+            if main:
+                _save(out / "last.pt", state(epoch, 0))
+    finally:
+        log.close()
+        _finish(world)
+    return metrics
+
+
+def _finish(world: int) -> None:
+    if world > 1 and torch.distributed.is_initialized():
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
+
+
+def load_checkpoint(path: os.PathLike):
+    """The model of a checkpoint written by :func:`train`, in eval mode, and its config."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # torch.load raises unpickling, zip and runtime errors for foreign files
+        raise ValueError(f"{path}: not a readable tplsd checkpoint ({type(e).__name__}: {str(e)[:200]})") from None
+    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
+        raise ValueError(f"{path}: not a tplsd checkpoint (no 'model' and 'config')")
+    model = build_model(ckpt["config"])
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), ckpt["config"]
+
+
+def list_configs() -> List[str]:
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))

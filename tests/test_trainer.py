@@ -1,0 +1,259 @@
+"""Training data, augmentation, configs, the training loop (checkpoints, exact resume, two gloo
+processes) and ``tplsd export``."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image, ImageDraw
+
+import tplsd
+from conftest import require
+from tplsd.cli import main
+
+torch = require("torch")
+require("torchvision")
+require("onnx")
+
+from tplsd.train.data import Augment, EpochSampler, LineDataset, SynthDataset, clip_lines, make_sample  # noqa: E402
+from tplsd.train.trainer import DEFAULTS, list_configs, load_checkpoint, load_config, train  # noqa: E402
+
+
+def picture(w=120, h=90):
+    img = Image.new("RGB", (w, h), (20, 20, 20))
+    lines = np.array([[10, 15, 100, 30], [30, 70, 60, 10], [5, 80, 110, 80]], float)
+    d = ImageDraw.Draw(img)
+    for x1, y1, x2, y2 in lines:
+        d.line([(x1, y1), (x2, y2)], fill=(255, 255, 255), width=3)
+    return np.asarray(img), lines
+
+
+def brightness_along(image, lines):
+    vals = []
+    for x1, y1, x2, y2 in lines:
+        t = np.linspace(0.05, 0.95, 40)
+        xs = np.clip(np.round(x1 + (x2 - x1) * t).astype(int), 0, image.shape[1] - 1)
+        ys = np.clip(np.round(y1 + (y2 - y1) * t).astype(int), 0, image.shape[0] - 1)
+        vals.append(image[ys, xs].mean())
+    return np.array(vals)
+
+
+@pytest.mark.parametrize("aug", [
+    Augment(hflip=1, vflip=0), Augment(hflip=0, vflip=1), Augment(hflip=0, vflip=0, rotate=30),
+    Augment(hflip=0, vflip=0, scale=(1.5, 1.5)), Augment(hflip=0.5, vflip=0.5, rotate=20, scale=(1, 1.4)),
+])
+def test_augmented_lines_stay_on_the_augmented_image(aug):
+    image, lines = picture()
+    for seed in range(4):
+        im, l = aug(image, lines, np.random.default_rng(seed))
+        assert im.shape == image.shape and len(l) >= 1
+        assert brightness_along(im, l).min() > 150, (seed, l)
+        assert np.all(l[:, [0, 2]] >= 0) and np.all(l[:, [0, 2]] <= image.shape[1] - 1)
+
+
+def test_square_rot90_moves_lines_with_the_image():
+    img = np.zeros((64, 64, 3), np.uint8)
+    img[10:13, 5:50] = 255
+    lines = np.array([[5, 11, 49, 11]], float)
+    for seed in range(6):
+        im, l = Augment(hflip=0, vflip=0, rot90=True)(img, lines, np.random.default_rng(seed))
+        assert brightness_along(im, l).min() > 200
+
+
+def test_flipped_image_has_flipped_targets():
+    img = Image.new("RGB", (64, 64), (20, 20, 20))
+    lines = np.array([[10.2, 15.3, 50.1, 30.7], [30.3, 60.1, 45.2, 10.4]])  # midpoints off the .5 ties
+    for x1, y1, x2, y2 in lines:
+        ImageDraw.Draw(img).line([(x1, y1), (x2, y2)], fill=(255, 255, 255), width=2)
+    image = np.asarray(img)
+    a = make_sample(image, lines, 64)
+    im, l = Augment(hflip=1, vflip=0)(image, lines, np.random.default_rng(0))
+    b = make_sample(im, l, 64)
+    np.testing.assert_allclose(b["root"], a["root"][:, ::-1], atol=1e-6)
+    np.testing.assert_allclose(b["line"], a["line"][:, ::-1])
+    np.testing.assert_allclose(b["image"], a["image"][:, :, ::-1], atol=2e-2)  # lighting blur is not flip-exact
+
+
+def test_clip_lines_drops_short_and_outside():
+    l = clip_lines(np.array([[-10, 5, 50, 5], [200, 200, 300, 300], [3, 3, 5, 3], [10, -20, 10, 200]]), 64, 48, 4)
+    np.testing.assert_allclose(l, [[0, 5, 50, 5], [10, 0, 10, 47]])
+
+
+def test_make_sample_scales_lines_and_encodes():
+    image, lines = picture(120, 90)
+    s = make_sample(image, lines, 60)
+    assert s["image"].shape == (3, 60, 60) and s["root"].shape == (60, 60) and s["disp"].shape == (4, 60, 60)
+    np.testing.assert_allclose(s["lines"][0], [(10.5) * 0.5 - 0.5, (15.5) * 60 / 90 - 0.5, 100.5 * 0.5 - 0.5,
+                                               30.5 * 60 / 90 - 0.5], atol=1e-4)
+    dec = tplsd.decode(s["root"], s["disp"], s["line"], threshold=0.5)[0]
+    assert len(dec) == 3
+    q = make_sample(image, lines, 64, 16)  # a stride-4 model's maps
+    assert q["root"].shape == (16, 16)
+
+
+def test_synth_dataset_is_deterministic_and_new_each_epoch():
+    d = SynthDataset(4, 48, seed=3, augment=Augment())
+    a, b = d[1], d[1]
+    np.testing.assert_array_equal(a["image"], b["image"])
+    d.set_epoch(1)
+    assert not np.array_equal(d[1]["image"], a["image"])
+    fixed = SynthDataset(4, 48, seed=3, fixed=True)
+    first = fixed[0]["image"]
+    fixed.set_epoch(5)
+    np.testing.assert_array_equal(fixed[0]["image"], first)
+
+
+def test_line_dataset_reads_synth_output_and_rescales(tmp_path):
+    assert main(["synth", "--out", str(tmp_path), "--count", "2", "--size", "80"]) == 0
+    ds = LineDataset(tmp_path / "train.json", input_size=40)
+    assert len(ds) == 2
+    s = ds[0]
+    raw = json.loads((tmp_path / "train.json").read_text())[0]
+    np.testing.assert_allclose(s["lines"][:2], (np.array(raw["lines"][:2]) + 0.5) * 0.5 - 0.5, atol=1e-3)
+    os.remove(tmp_path / "images" / raw["filename"])
+    with pytest.raises(tplsd.TplsdIOError, match="not found"):
+        LineDataset(tmp_path / "train.json")
+
+
+def test_epoch_sampler_splits_and_resumes():
+    s = EpochSampler(10, seed=1)
+    s.set_epoch(2)
+    full = list(s)
+    assert sorted(full) == list(range(10))
+    s.set_epoch(2, start=4)
+    assert list(s) == full[4:]
+    parts = []
+    for r in range(3):
+        q = EpochSampler(10, seed=1, rank=r, world=3)
+        q.set_epoch(2)
+        parts.append(list(q))
+    assert all(len(p) == 3 for p in parts) and len(set(sum(parts, []))) == 9
+
+
+def test_bundled_configs_load_and_build():
+    assert {"default", "lite", "res34", "hg", "tiny"} <= set(list_configs())
+    from tplsd.train.trainer import build_model
+    for name in ("lite", "res34", "hg", "tiny", "default"):
+        cfg = load_config(name)
+        assert cfg["model"]["name"] in ("lite", "res34", "hg", "tiny")
+        m = build_model(load_config(name, ["model.input_size=64"]))
+        assert m.cfg.input_size == 64
+    cfg = load_config("hg")
+    assert cfg["model"]["input_size"] == 512 and cfg["optim"]["milestones"] == [150, 250, 350]
+    cfg = load_config("lite", ["optim.epochs=3", "model.options.mcm=false", "data.train=/x/train.json"])
+    assert cfg["optim"]["epochs"] == 3 and cfg["model"]["options"] == {"mcm": False} and cfg["data"]["train"] == "/x/train.json"
+    with pytest.raises(ValueError, match="unknown setting 'optim.epoch'"):
+        load_config(None, ["optim.epoch=3"])
+    with pytest.raises(ValueError, match="SECTION.KEY=VALUE"):
+        load_config(None, ["epochs"])
+    with pytest.raises(FileNotFoundError, match="neither a file nor a bundled config"):
+        load_config("nope")
+    assert set(DEFAULTS) == {"model", "data", "augment", "optim", "loss", "run", "decode"}
+
+
+SMALL = ["model.input_size=48", "data.synth_length=8", "data.val_length=4", "optim.batch_size=4", "run.workers=0",
+         "run.val_every=1", "run.log_every=1", "run.checkpoint_every=1", "optim.milestones=[1]"]
+
+
+def small(epochs, *extra):
+    return load_config("default", SMALL + [f"optim.epochs={epochs}", *extra])
+
+
+def test_training_resumes_exactly(tmp_path):
+    """Two epochs straight, and one epoch then a resume, give the same weights."""
+    torch.manual_seed(0)
+    m1 = train(small(2), tmp_path / "a", progress=False)
+    train(small(1), tmp_path / "b", progress=False)
+    m2 = train(small(2), tmp_path / "b", resume=tmp_path / "b" / "last.pt", progress=False)
+    a = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
+    b = torch.load(tmp_path / "b" / "last.pt", weights_only=False)
+    assert a["step"] == b["step"] == 4 and a["epoch"] == b["epoch"] == 2
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    assert m1 == m2 and set(m1) == {"sAP5", "sAP10", "sAP15", "LAP", "FH", "APH"}
+    log = [json.loads(l) for l in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    kinds = [e["kind"] for e in log]
+    assert kinds.count("train") == 4 and kinds.count("val") == 2
+    assert all(np.isfinite(e["total"]) for e in log if e["kind"] == "train")
+    assert (tmp_path / "a" / "best.pt").exists() and list((tmp_path / "a" / "tb").iterdir())
+    assert load_config(str(tmp_path / "a" / "config.toml"))["optim"]["epochs"] == 2
+
+
+def test_mid_epoch_checkpoint_resumes_at_its_batch(tmp_path):
+    """run.max_steps stops mid-epoch with a checkpoint; the resumed run does the remaining batches
+    and ends with the same weights as an uninterrupted run."""
+    three = ["data.synth_length=12"]
+    train(small(1, *three), tmp_path / "a", progress=False)
+    train(small(1, *three, "run.max_steps=2"), tmp_path / "b", progress=False)
+    ck = torch.load(tmp_path / "b" / "last.pt", weights_only=False)
+    assert (ck["epoch"], ck["batch"], ck["step"]) == (0, 2, 2)
+    train(small(1, *three), tmp_path / "b", resume=tmp_path / "b" / "last.pt", progress=False)
+    logs = [json.loads(l) for l in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    assert [e["step"] for e in logs if e["kind"] == "train"] == [1, 2, 3]
+    a = torch.load(tmp_path / "a" / "last.pt", weights_only=False)["model"]
+    b = torch.load(tmp_path / "b" / "last.pt", weights_only=False)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_cli_train_and_export(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["train", "--config", "default", "--out", str(out), "--val", "synth"]
+    for s in SMALL + ["optim.epochs=1"]:
+        args += ["--set", s]
+    assert main(args) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["sAP10"] >= 0
+    assert main(["export", str(out / "last.pt"), str(tmp_path / "m.onnx"), "--input-size", "64", "--threshold", "0.2"]) == 0
+    det = tplsd.Detector(tmp_path / "m.onnx")
+    assert det.input_size == (64, 64) and det.spec["decode"]["threshold"] == 0.2 and det.spec["family"] == "tplsd-tiny"
+    model, _ = load_checkpoint(out / "last.pt")
+    img = (np.random.default_rng(0).random((50, 70, 3)) * 255).astype(np.uint8)
+    model.cfg.input_size = 64
+    with torch.no_grad():
+        o = model(torch.from_numpy(det.preprocess(img)))
+    r = det.run(img)
+    assert max(float(np.abs(o[k].numpy() - r[k]).max()) for k in ("root", "disp", "line")) < 1e-4
+    # errors name the problem
+    assert main(["train", "--config", "nope"]) == 2
+    assert "neither a file nor a bundled config" in capsys.readouterr().err
+    assert main(["train", "--config", "default", "--resume", str(tmp_path / "missing.pt")]) == 2
+    assert main(["export", str(tmp_path / "m.onnx"), str(tmp_path / "x.onnx")]) == 2
+    assert "not a" in capsys.readouterr().err
+
+
+def test_dynamic_export_runs_any_batch_and_size(tmp_path):
+    import onnxruntime as ort
+
+    from tplsd.train.export import export_onnx
+    from tplsd.train.models import create_model
+
+    for name in ("tiny", "hg"):
+        m = create_model(name, input_size=64).eval()
+        export_onnx(m, tmp_path / f"{name}.onnx", dynamic=True)
+        sess = ort.InferenceSession(str(tmp_path / f"{name}.onnx"))
+        for shape in [(1, 3, 64, 64), (2, 3, 96, 128)]:
+            x = torch.rand(*shape)
+            r = sess.run(None, {"image": x.numpy()})
+            with torch.no_grad():
+                o = m(x)
+            assert all(np.abs(o[k].numpy() - v).max() < 1e-4 for k, v in zip(("root", "disp", "line"), r))
+            assert r[0].shape[-2:] == (shape[2] // m.cfg.stride, shape[3] // m.cfg.stride)
+
+
+def test_two_gloo_processes_train_on_cpu(tmp_path):
+    """torchrun with two CPU processes (DistributedDataParallel, gloo): both train, rank 0 writes."""
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "tplsd",
+           "train", "--config", "default", "--out", str(tmp_path), "--val", ""]
+    for s in SMALL + ["optim.epochs=1", "run.threads=1"]:
+        cmd += ["--set", s]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    log = [json.loads(l) for l in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert log[0]["kind"] == "start" and log[0]["world_size"] == 2
+    # 8 scenes, 2 processes, 4 per batch: one step, each process on its own half
+    assert [e["step"] for e in log if e["kind"] == "train"] == [1]
+    ck = torch.load(tmp_path / "last.pt", weights_only=False)
+    assert ck["step"] == 1
