@@ -198,6 +198,14 @@ def test_mid_epoch_checkpoint_resumes_at_its_batch(tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_resume_may_reschedule(tmp_path):
+    train(small(1, "optim.milestones=[5]"), tmp_path, progress=False)
+    train(small(2, "optim.milestones=[1]"), tmp_path, resume=tmp_path / "last.pt", progress=False)
+    logs = [json.loads(l) for l in (tmp_path / "log.jsonl").read_text().splitlines()]
+    lrs = [(e["epoch"], e["lr"]) for e in logs if e["kind"] == "train"]
+    assert lrs == [(0, 1e-3), (0, 1e-3), (1, pytest.approx(1e-4)), (1, pytest.approx(1e-4))]
+
+
 def test_cli_train_and_export(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["train", "--config", "default", "--out", str(out), "--val", "synth"]

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import json
+from collections import Counter
 import math
 import os
 import sys
@@ -220,8 +221,8 @@ def _save(path: Path, state: Dict[str, Any]) -> None:
 def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] = None,
           progress: bool = True) -> Dict[str, Any]:
     """Train as ``cfg`` says, writing to ``out``; ``resume``: a checkpoint to continue from (its
-    config is used; ``cfg`` may change only ``optim.epochs`` and ``run``). Returns the last
-    validation metrics (empty without validation)."""
+    config is used; ``cfg`` may change only ``optim.epochs``, ``optim.milestones`` and ``run``).
+    Returns the last validation metrics (empty without validation)."""
     out = Path(out)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -229,7 +230,9 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
     if resume is not None:
         ckpt = torch.load(resume, map_location="cpu", weights_only=False)
         saved = ckpt["config"]
-        saved["optim"]["epochs"], saved["run"] = cfg["optim"]["epochs"], cfg["run"]
+        for key in ("epochs", "milestones"):  # a resumed run may be lengthened or rescheduled
+            saved["optim"][key] = cfg["optim"][key]
+        saved["run"] = cfg["run"]
         cfg = saved
     run = cfg["run"]
     want = run["device"]
@@ -261,6 +264,11 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
+        # A new schedule applies from here: set the rate the new milestones give at this epoch.
+        sched.milestones = Counter(int(m) for m in cfg["optim"]["milestones"])
+        drops = sum(1 for m in cfg["optim"]["milestones"] if int(m) <= sched.last_epoch)
+        for group, base in zip(opt.param_groups, sched.base_lrs):
+            group["lr"] = base * float(cfg["optim"]["gamma"]) ** drops
         scaler.load_state_dict(ckpt["scaler"])
         epoch, pos, step, best = ckpt["epoch"], ckpt["batch"], ckpt["step"], ckpt.get("best", -1.0)
         torch.set_rng_state(ckpt["torch_rng"])

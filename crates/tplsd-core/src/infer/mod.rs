@@ -207,6 +207,13 @@ pub struct Detector {
     input_size: [usize; 2],
 }
 
+/// tplsd's default model (ONNX, with its [`ModelSpec`] in the metadata; see `MODEL_CARD.md`),
+/// embedded by the cargo feature `default-model`. Without the feature, load the same file,
+/// `python/tplsd/models/default.onnx` in the repository (or `tplsd/models/default.onnx` inside the
+/// installed Python package), with [`Detector::builder`].
+#[cfg(feature = "default-model")]
+pub const DEFAULT_MODEL: &[u8] = include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../python/tplsd/models/default.onnx"));
+
 /// The raw outputs of one model run, by output name.
 pub type Outputs = HashMap<String, ArrayD<f32>>;
 
@@ -224,6 +231,13 @@ impl Detector {
     /// A builder for a model held in memory (an embedded model, say).
     pub fn builder_from_bytes(bytes: impl Into<Vec<u8>>) -> DetectorBuilder {
         DetectorBuilder { model: ModelSource::Bytes(bytes.into()), spec: None, provider: Provider::Cpu, threads: 0 }
+    }
+
+    /// A builder for tplsd's default model, embedded in the binary by the cargo feature
+    /// `default-model` (see [`DEFAULT_MODEL`]).
+    #[cfg(feature = "default-model")]
+    pub fn default_builder() -> DetectorBuilder {
+        Self::builder_from_bytes(DEFAULT_MODEL)
     }
 
     fn check(session: Session, spec: ModelSpec, origin: &str) -> Result<Detector> {
