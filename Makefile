@@ -6,7 +6,7 @@ PIP := $(PYTHON) -m pip
 SHARED ?= $(abspath ../shared)
 export TPLSD_SHARED := $(SHARED)
 
-.PHONY: install install-test demo test test-rust test-python lint bench
+.PHONY: install install-test demo test test-rust test-python lint bench default-model
 
 install:
 	$(PIP) install -q .
@@ -14,11 +14,10 @@ install:
 # torch (CPU use of the PyPI wheel) backs the reference checks and the training package.
 install-test: install
 	$(PIP) install -q "pytest>=7" "hypothesis>=6" "matplotlib>=3.5" scipy pyedgeeval line-seg-eval \
-		torch torchvision onnx onnxscript
+		opencv-python-headless torch torchvision onnx onnxscript tensorboard
 
 demo: install
-	tplsd detect $(SHARED)/data/wireframe/images/00031546.png \
-		--model $(SHARED)/models/mlsd/mlsd_tiny_512_maps.onnx --spec mlsd --draw out/
+	tplsd detect examples/room.png --draw out/ --json out/room.json
 
 lint:
 	cargo fmt --all --check
@@ -26,6 +25,7 @@ lint:
 
 test-rust:
 	cargo test --workspace
+	cargo test -p tplsd-core --features default-model --test default_model
 	cargo bench --no-run --workspace
 
 test-python:
@@ -38,3 +38,9 @@ bench:
 	cargo bench --workspace
 	$(PYTHON) benches/bench_decode.py
 	$(PYTHON) benches/bench_metrics.py
+
+# Retrain and re-export the shipped default model (MODEL_CARD.md): about 1.5 hours on 2 CPU cores.
+default-model:
+	tplsd train --config default --out runs/default --resume auto
+	tplsd export runs/default/last.pt python/tplsd/models/default.onnx --input-size 320 \
+		--family tplsd-default --calibrate

@@ -74,14 +74,11 @@ def detector_method(path, spec=None, **options):
 
 
 def evaluate(method, images, gts, desc):
-    preds, times = [], []
+    preds = []
     for img, gt in tqdm(list(zip(images, gts)), desc=desc, leave=False):
-        t = time.perf_counter()
         lines, scores = method(img)
-        times.append(time.perf_counter() - t)
         preds.append({"filename": gt["filename"], "lines": lines, "scores": scores})
-    method(images[0])  # the first call above included warm-up; time a warm run list instead
-    warm = []
+    warm = []  # timed separately, after the warm-up above
     for img in images[: min(len(images), 20)]:
         t = time.perf_counter()
         method(img)

@@ -167,8 +167,12 @@ def test_cli_detect_reports_bad_images_and_keeps_going(mlsd_dir, wireframe, tmp_
     assert sorted(f.name for f in draw.iterdir()) == sorted(p.stem + ".png" for p in images(wireframe)[:2])
 
 
-def test_cli_without_model_says_what_to_do(tmp_path, capsys, wireframe):
-    if tplsd.default_model_path() is not None:
-        pytest.skip("this build ships a default model")
+def test_without_a_packaged_model_the_error_says_what_to_do(tmp_path, capsys, wireframe, monkeypatch):
+    """A build without models/default.onnx (a source checkout without it, say)."""
+    import tplsd.detector
+
+    monkeypatch.setattr(tplsd.detector, "default_model_path", lambda: None)
     assert cli(["detect", str(images(wireframe)[0])]) == 2
     assert "--model" in capsys.readouterr().err
+    with pytest.raises(tplsd.ModelError, match="model=PATH.onnx"):
+        tplsd.detect(images(wireframe)[0])

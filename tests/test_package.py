@@ -19,5 +19,12 @@ def test_stubs_declare_every_public_name_of_the_extension():
 def test_cli_help_lists_the_commands(capsys):
     parser = build_parser()
     text = parser.format_help()
-    assert "detect" in text and "eval" in text
+    assert all(c in text for c in ("detect", "eval", "train", "export", "synth"))
     assert tplsd.__version__
+
+
+def test_package_data_is_installed():
+    """The bundled configs and the default model sit inside the installed package."""
+    root = __import__("pathlib").Path(tplsd.__file__).parent
+    assert {p.stem for p in (root / "train" / "configs").glob("*.toml")} >= {"default", "lite", "res34", "hg", "tiny"}
+    assert (root / "models" / "default.onnx").is_file()

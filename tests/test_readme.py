@@ -14,6 +14,7 @@ def test_readme_python_blocks_run(shared, tmp_path, monkeypatch):
     root = tmp_path / "repo"
     root.mkdir()
     os.symlink(shared, tmp_path / "shared")
+    os.symlink(REPO / "examples", root / "examples")
     monkeypatch.chdir(root)
     for code in blocks:
         exec(compile(code, "README.md", "exec"), {})

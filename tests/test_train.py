@@ -91,7 +91,7 @@ def test_losses():
     assert float(weighted_bce(pred, target)) > 3 * float(torch.nn.functional.binary_cross_entropy(pred, target))
 
 
-@pytest.mark.parametrize("name", ["tiny", "lite", "res34"])
+@pytest.mark.parametrize("name", ["tiny", "lite", "res34", "hg"])
 def test_exported_model_runs_from_rust_like_pytorch(name, tmp_path):
     torch.manual_seed(0)
     m = create_model(name, input_size=128).eval()

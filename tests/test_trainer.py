@@ -223,6 +223,9 @@ def test_cli_train_and_export(tmp_path, capsys):
         o = model(torch.from_numpy(det.preprocess(img)))
     r = det.run(img)
     assert max(float(np.abs(o[k].numpy() - r[k]).max()) for k in ("root", "disp", "line")) < 1e-4
+    assert main(["export", str(out / "last.pt"), str(tmp_path / "c.onnx"), "--calibrate"]) == 0
+    t = tplsd.Detector(tmp_path / "c.onnx").spec["decode"]["threshold"]
+    assert 0 < t < 1 and "calibrated threshold" in capsys.readouterr().err
     # errors name the problem
     assert main(["train", "--config", "nope"]) == 2
     assert "neither a file nor a bundled config" in capsys.readouterr().err

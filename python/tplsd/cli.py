@@ -32,7 +32,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
 
     model = args.model or default_model_path()
     if model is None:
-        print("error: this build of tplsd ships no default model yet; pass --model PATH.onnx "
+        print("error: this build of tplsd has no default model (tplsd/models/default.onnx); pass --model PATH.onnx "
               "(and --spec mlsd|tplsd|SPEC.json if the model has no tplsd_spec metadata)", file=sys.stderr)
         return 2
     images = _expand(args.images)
@@ -197,9 +197,19 @@ def _cmd_export(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"tplsd export: {e}", file=sys.stderr)
         return 2
+    threshold = args.threshold
+    if args.calibrate:
+        from .train.trainer import calibrate_threshold
+
+        try:
+            threshold = calibrate_threshold(model, cfg)
+        except ValueError as e:
+            print(f"tplsd export: {e}", file=sys.stderr)
+            return 2
+        print(f"calibrated threshold {threshold:.4f} (best sF10 on the validation set)", file=sys.stderr)
     if args.input_size:
         model.cfg.input_size = int(args.input_size)
-    decode = {k: v for k, v in (("threshold", args.threshold), ("min_length", args.min_length)) if v is not None}
+    decode = {k: v for k, v in (("threshold", threshold), ("min_length", args.min_length)) if v is not None}
     spec = export_onnx(model, args.output, family=args.family or f"tplsd-{cfg['model']['name']}", decode=decode,
                        dynamic=args.dynamic)
     print(f"wrote {args.output} ({Path(args.output).stat().st_size / 1e6:.1f} MB, input {spec['input_size']})",
@@ -287,7 +297,9 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("checkpoint", help="checkpoint written by tplsd train (last.pt or best.pt)")
     x.add_argument("output", help="ONNX file to write")
     x.add_argument("--input-size", type=int, help="input size (default: the training size)")
-    x.add_argument("--threshold", type=float, help="default score threshold stored in the spec")
+    x.add_argument("--threshold", type=float, help="default score threshold stored in the spec (default 0.25)")
+    x.add_argument("--calibrate", action="store_true",
+                   help="store instead the threshold at the best sF10 on the checkpoint's validation set")
     x.add_argument("--min-length", type=float, help="default minimum length (map pixels) stored in the spec")
     x.add_argument("--family", help="model family name stored in the spec (default tplsd-<variant>)")
     x.add_argument("--dynamic", action="store_true", help="dynamic batch and input size in the graph "

@@ -179,7 +179,7 @@ def detect(image: ImageLike, model: Union[str, os.PathLike, None] = None, *, spe
         model = default_model_path()
         if model is None:
             raise _core.ModelError(
-                "this build of tplsd ships no default model yet; pass model=PATH.onnx "
+                "this build of tplsd has no default model (tplsd/models/default.onnx); pass model=PATH.onnx "
                 "(and spec='mlsd' or 'tplsd' if the model has no tplsd_spec metadata)"
             )
     key = (os.fspath(model), spec)

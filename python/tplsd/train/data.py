@@ -201,25 +201,28 @@ class LineDataset(torch.utils.data.Dataset):
                  augment: Optional[Augment] = None, seed: int = 0, map_stride: int = 1):
         path = Path(annotations)
         self.records = load_ground_truth(path)
-        if path.is_dir():
-            roots = [path]
-        elif images is not None:
-            roots = [Path(images)]
+        if images is not None:
+            self.roots = [Path(images)]
+        elif path.is_dir():
+            self.roots = [path]
         else:
-            roots = [path.parent / "images", path.parent]
-        self.roots = roots if images is None else [Path(images)]
+            self.roots = [path.parent / "images", path.parent]
         self.input_size, self.augment, self.seed, self.epoch = int(input_size), augment, int(seed), 0
         self.map_size = self.input_size // int(map_stride)
-        missing = [r["filename"] for r in self.records if self._find(r["filename"]) is None]
+        self.paths = [self._find(r["filename"]) for r in self.records]
+        missing = [r["filename"] for r, p in zip(self.records, self.paths) if p is None]
         if missing:
             raise _core.TplsdIOError(f"{path}: {len(missing)} image(s) not found under "
                                      f"{', '.join(map(str, self.roots))}, e.g. {missing[0]!r}")
 
     def _find(self, name: str) -> Optional[Path]:
         for root in self.roots:
-            for cand in (root / name, *root.rglob(name)) if root.is_dir() and not (root / name).exists() else (root / name,):
-                if cand.exists():
-                    return cand
+            if (root / name).is_file():
+                return root / name
+        for root in self.roots:  # YorkUrban keeps each image in a folder of its own
+            hits = sorted(root.rglob(Path(name).name)) if root.is_dir() else []
+            if hits:
+                return hits[0]
         return None
 
     def set_epoch(self, epoch: int) -> None:
@@ -229,8 +232,7 @@ class LineDataset(torch.utils.data.Dataset):
         return len(self.records)
 
     def raw(self, i: int):
-        r = self.records[i]
-        p = self._find(r["filename"])
+        r, p = self.records[i], self.paths[i]
         try:
             with Image.open(p) as im:
                 image = np.asarray(im.convert("RGB"))

@@ -152,8 +152,10 @@ def _dataset(cfg, which: str, seed: int, stride: int):
     return LineDataset(source, d[f"{which}_images"] or None, size, augment=aug, seed=seed, map_stride=stride)
 
 
-def validate(model, dataset, device, cfg, batch_size: int = 8, progress: bool = False) -> Dict[str, Any]:
-    """sAP, LAP and FH of ``model`` on ``dataset`` through the Rust decoder and evaluator."""
+def validate(model, dataset, device, cfg, batch_size: int = 8, progress: bool = False,
+             full: bool = False) -> Dict[str, Any]:
+    """sAP, LAP and FH of ``model`` on ``dataset`` through the Rust decoder and evaluator
+    (``full``: the whole report, curves included)."""
     model.eval()
     size = int(cfg["model"]["input_size"])
     ev = M.Evaluator(fh_thresholds=[round(0.1 * i, 1) for i in range(1, 10)])
@@ -177,7 +179,21 @@ def validate(model, dataset, device, cfg, batch_size: int = 8, progress: bool = 
             ev.update(preds, gts)
     model.train()
     r = ev.summarize()
-    return {key: r[key] for key in ("sAP5", "sAP10", "sAP15", "LAP", "FH", "APH")}
+    return r if full else {key: r[key] for key in ("sAP5", "sAP10", "sAP15", "LAP", "FH", "APH")}
+
+
+def calibrate_threshold(model, cfg: Dict[str, Any], progress: bool = True) -> float:
+    """The score threshold at the best F-score of the sAP10 curve on the config's validation set
+    (a decoding default for an exported model that does not look at any test data)."""
+    if not cfg["data"]["val"]:
+        raise ValueError("the checkpoint's config has no validation set (data.val) to calibrate on")
+    ds = _dataset(cfg, "val", int(cfg["run"]["seed"]), model.cfg.stride)
+    c = validate(model, ds, torch.device("cpu"), cfg, progress=progress, full=True)["curves"]["sAP10"]
+    p, r, score = (np.asarray(c[k], np.float64) for k in ("precision", "recall", "score"))
+    if len(score) == 0:
+        raise ValueError("the model finds no segments on the validation set; nothing to calibrate")
+    f = np.where(p + r > 0, 2 * p * r / np.maximum(p + r, 1e-12), 0.0)
+    return float(score[int(np.argmax(f))])
 
 
 class _Log:
