@@ -60,7 +60,7 @@ def test_default_model_beats_lsd_on_real_images(shared):
         h, w = img.shape[:2]
         lines, _, _, nfa = lsd.detect(cv2.resize(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), (320, 320),
                                                  interpolation=cv2.INTER_AREA))
-        lines = (lines.reshape(-1, 4).astype(float) + 0.5) * [w / 320, h / 320] * 2 - 0.5
+        lines = (lines.reshape(-1, 4).astype(float) + 0.5) * np.array([w / 320, h / 320] * 2) - 0.5
         nfa = nfa.reshape(-1).astype(float)
         theirs.append({"filename": g["filename"], "lines": lines, "scores": nfa / (nfa + 10)})
     th = [round(0.02 * i, 2) for i in range(1, 50)]

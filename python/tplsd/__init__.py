@@ -1,8 +1,11 @@
 """tplsd: line segment detection with TP-LSD tri-points.
 
 >>> import tplsd
+>>> from tplsd.synth import render
+>>> result = tplsd.detect(render(3, size=320).image)   # a path, array or PIL image; the packaged model
+>>> result.lines.shape[1], len(result) == len(result.scores) > 0
+(4, True)
 >>> result = tplsd.detect("photo.jpg", model="model.onnx")   # doctest: +SKIP
->>> result.lines, result.scores                              # doctest: +SKIP
 """
 
 from ._core import (

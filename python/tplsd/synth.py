@@ -197,30 +197,15 @@ class _Camera:
     cy: float
     near: float = 0.05
 
-    def project(self, pts3):
-        """Camera-space clip against the near plane happens in :meth:`polygon`."""
-        p = (pts3 - self.pos) @ self.rot.T
-        return p
-
     def polygon(self, pts3, real=None):
-        pc = self.project(np.asarray(pts3, np.float64))
+        """World polygon -> image polygon, clipped against the near plane (clip edges not real)."""
+        pc = (np.asarray(pts3, np.float64) - self.pos) @ self.rot.T
         real = np.ones(len(pc), bool) if real is None else np.asarray(real, bool)
         pc, real = _clip_halfplane(pc, real, lambda p: p[:, 2] - self.near)
         if len(pc) < 3:
             return None, None
         uv = np.stack([self.f * pc[:, 0] / pc[:, 2] + self.cx, self.f * pc[:, 1] / pc[:, 2] + self.cy], 1)
         return uv, real
-
-    def segment(self, a, b):
-        pc = self.project(np.array([a, b], np.float64))
-        za, zb = pc[:, 2] - self.near
-        if za < 0 and zb < 0:
-            return None
-        if za < 0 or zb < 0:
-            t = za / (za - zb)
-            cut = pc[0] + (pc[1] - pc[0]) * t
-            pc = np.array([cut, pc[1]]) if za < 0 else np.array([pc[0], cut])
-        return np.stack([self.f * pc[:, 0] / pc[:, 2] + self.cx, self.f * pc[:, 1] / pc[:, 2] + self.cy], 1)
 
 
 def _rotation(yaw, pitch, roll):
@@ -231,7 +216,7 @@ def _rotation(yaw, pitch, roll):
     return rz @ rx @ ry
 
 
-def _camera_for(cv: _Canvas, rng, yaw, pitch, roll, pos, fov_deg) -> _Camera:
+def _camera_for(cv: _Canvas, yaw, pitch, roll, pos, fov_deg) -> _Camera:
     f = 0.5 * cv.w / math.tan(math.radians(fov_deg) / 2)
     return _Camera(_rotation(yaw, pitch, roll), np.asarray(pos, np.float64), f, (cv.w - 1) / 2, (cv.h - 1) / 2)
 
@@ -293,7 +278,7 @@ def _room(cv: _Canvas, corridor: bool) -> None:
     depth = rng.uniform(8, 30) if corridor else rng.uniform(2.5, 10)
     back = rng.uniform(0.5, 2.5)
     yaw = rng.uniform(-0.25, 0.25) if corridor else rng.uniform(-0.7, 0.7)
-    cam = _camera_for(cv, rng, yaw, rng.uniform(-0.3, 0.3), rng.normal(0, 0.05), (0, 0, 0), rng.uniform(55, 95))
+    cam = _camera_for(cv, yaw, rng.uniform(-0.3, 0.3), rng.normal(0, 0.05), (0, 0, 0), rng.uniform(55, 95))
     light = np.array([rng.normal(), -1.0, rng.normal()])
     light /= np.linalg.norm(light)
     wall = _paint(rng)
@@ -420,7 +405,7 @@ def _facade(cv: _Canvas) -> None:
     rng = cv.rng
     dist = rng.uniform(6, 25)
     yaw = rng.uniform(-0.8, 0.8)
-    cam = _camera_for(cv, rng, yaw, rng.uniform(-0.35, 0.05), rng.normal(0, 0.04), (0, 0, 0), rng.uniform(50, 85))
+    cam = _camera_for(cv, yaw, rng.uniform(-0.35, 0.05), rng.normal(0, 0.04), (0, 0, 0), rng.uniform(50, 85))
     light = np.array([rng.normal(), -1.0, rng.normal()])
     light /= np.linalg.norm(light)
     ground = 1.6
@@ -682,15 +667,11 @@ def _ground_truth(cv: _Canvas, ids, means, min_contrast, min_length):
         return np.zeros((0, 4))
     seg = np.array([np.concatenate([a, b]) for a, b in edges])
     segs = []
-    for e, (a, b) in enumerate(edges):
-        cl = _clip_segment(a, b, cv.w - 1, cv.h - 1)
-        if cl is None:
-            continue
-        p0, p1 = cl
+    clipped, kept = clip_lines(seg, cv.w, cv.h, min_length, return_index=True)
+    for e, c in zip(kept, clipped):
+        p0, p1 = c[:2], c[2:]
         d = p1 - p0
         length = float(np.hypot(*d))
-        if length < min_length:
-            continue
         u = d / length
         n = np.array([-u[1], u[0]])
         t = np.append(np.arange(0, length, 0.5), length)
@@ -766,22 +747,30 @@ def _snap(seg, e, p0, u, t0, t1, length, tol=1.5):
     return nearest(t0), nearest(t1)
 
 
-def _clip_segment(a, b, xmax, ymax):
-    d = b - a
-    t0, t1 = 0.0, 1.0
-    for p, q in ((-d[0], a[0]), (d[0], xmax - a[0]), (-d[1], a[1]), (d[1], ymax - a[1])):
-        if abs(p) < 1e-12:
-            if q < 0:
-                return None
-            continue
-        r = q / p
-        if p < 0:
-            t0 = max(t0, r)
-        else:
-            t1 = min(t1, r)
-        if t0 > t1:
-            return None
-    return a + t0 * d, a + t1 * d
+def clip_lines(lines: np.ndarray, w: int, h: int, min_length: float = 0.0, *, return_index: bool = False):
+    """Clip segments ``(N, 4)`` to the image ``[0, w - 1] x [0, h - 1]`` (vectorised Liang-Barsky)
+    and drop those shorter than ``min_length`` afterwards; ``return_index`` also returns the
+    indices of the segments kept."""
+    lines = np.asarray(lines, np.float64).reshape(-1, 4)
+    p, d = lines[:, :2], lines[:, 2:] - lines[:, :2]
+    t0, t1 = np.zeros(len(lines)), np.ones(len(lines))
+    for k, hi in ((0, w - 1), (1, h - 1)):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ra, rb = (0 - p[:, k]) / d[:, k], (hi - p[:, k]) / d[:, k]
+        lo, up = np.minimum(ra, rb), np.maximum(ra, rb)
+        flat = d[:, k] == 0
+        inside = (p[:, k] >= 0) & (p[:, k] <= hi)
+        lo = np.where(flat, np.where(inside, -np.inf, np.inf), lo)
+        up = np.where(flat, np.where(inside, np.inf, -np.inf), up)
+        t0, t1 = np.maximum(t0, lo), np.minimum(t1, up)
+    keep = t1 > t0
+    t0, t1 = np.where(keep, t0, 0.0), np.where(keep, t1, 0.0)
+    out = np.concatenate([p + t0[:, None] * d, p + t1[:, None] * d], 1)
+    out[:, [0, 2]] = out[:, [0, 2]].clip(0, w - 1)  # float rounding at the border
+    out[:, [1, 3]] = out[:, [1, 3]].clip(0, h - 1)
+    keep &= np.hypot(out[:, 2] - out[:, 0], out[:, 3] - out[:, 1]) >= min_length
+    idx = np.flatnonzero(keep)
+    return (out[idx], idx) if return_index else out[idx].astype(np.float32)
 
 
 def _merge_duplicates(lines, angle_tol=math.radians(2.0), dist_tol=1.0):

@@ -29,7 +29,7 @@ from PIL import Image
 from .. import _core
 from ..decoding import encode
 from ..io import load_ground_truth
-from ..synth import render
+from ..synth import clip_lines, render
 
 
 @dataclass
@@ -97,32 +97,6 @@ def _pil_affine(a, b):
     # src_c = a @ dst_c + b with centre coordinates; corner coordinates add 0.5 to both sides.
     off = b + 0.5 - a @ np.array([0.5, 0.5])
     return (a[0, 0], a[0, 1], off[0], a[1, 0], a[1, 1], off[1])
-
-
-def clip_lines(lines: np.ndarray, w: int, h: int, min_length: float) -> np.ndarray:
-    """Clip segments to the image ``[0, w - 1] x [0, h - 1]`` and drop those shorter than
-    ``min_length`` afterwards (vectorised Liang-Barsky)."""
-    lines = np.asarray(lines, np.float64).reshape(-1, 4)
-    if len(lines) == 0:
-        return np.zeros((0, 4), np.float32)
-    p, d = lines[:, :2], lines[:, 2:] - lines[:, :2]
-    t0, t1 = np.zeros(len(lines)), np.ones(len(lines))
-    for k, hi in ((0, w - 1), (1, h - 1)):
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ra, rb = (0 - p[:, k]) / d[:, k], (hi - p[:, k]) / d[:, k]
-        lo, up = np.minimum(ra, rb), np.maximum(ra, rb)
-        flat = d[:, k] == 0
-        inside = (p[:, k] >= 0) & (p[:, k] <= hi)
-        lo = np.where(flat, np.where(inside, -np.inf, np.inf), lo)
-        up = np.where(flat, np.where(inside, np.inf, -np.inf), up)
-        t0, t1 = np.maximum(t0, lo), np.minimum(t1, up)
-    keep = t1 > t0
-    t0, t1 = np.where(keep, t0, 0.0), np.where(keep, t1, 0.0)
-    out = np.concatenate([p + t0[:, None] * d, p + t1[:, None] * d], 1)[keep]
-    out[:, [0, 2]] = out[:, [0, 2]].clip(0, w - 1)  # float rounding at the border
-    out[:, [1, 3]] = out[:, [1, 3]].clip(0, h - 1)
-    length = np.hypot(out[:, 2] - out[:, 0], out[:, 3] - out[:, 1])
-    return out[length >= min_length].astype(np.float32)
 
 
 def make_sample(image: np.ndarray, lines: np.ndarray, input_size: int, map_size: Optional[int] = None,
