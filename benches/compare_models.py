@@ -113,6 +113,7 @@ def main():
     if model is None:
         raise SystemExit("no packaged model in this build; pass --model")
     mlsd = shared / "models" / "mlsd"
+    ours_threshold = tplsd.Detector(model).spec["decode"]["threshold"]
     methods = {
         "tplsd default (320)": detector_method(model, threshold=args.threshold),
         "OpenCV LSD (320)": lsd_method(),
@@ -156,7 +157,8 @@ def main():
         for name, color in (("tplsd default (320)", (255, 64, 0)), ("OpenCV LSD (320)", (0, 160, 255)),
                             ("M-LSD tiny (320)", (0, 200, 0))):
             p = real_preds[name][i]
-            keep = np.asarray(p["scores"]) >= (0.25 if name.startswith("tplsd") else 0.5 if "LSD (" in name else 0.1)
+            # each method at its own display threshold: the spec's, LSD's nfa 10, M-LSD's 0.1
+            keep = np.asarray(p["scores"]) >= (ours_threshold if name.startswith("tplsd") else 0.5 if "LSD (" in name else 0.1)
             panels.append(overlay(img, np.asarray(p["lines"]).reshape(-1, 4)[keep], color))
         panels.append(overlay(img, gt["lines"], (255, 0, 255)))
         Image.fromarray(np.concatenate(panels, 1)).save(od / f"{Path(gt['filename']).stem}.png")
