@@ -22,7 +22,8 @@ fn embedded_model_finds_the_example_scene_lines() {
 
     let examples = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../examples");
     let image = open_image(examples.join("room.png")).unwrap();
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(examples.join("room.json")).unwrap()).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(examples.join("room.json")).unwrap()).unwrap();
     let gt: Vec<[f64; 4]> = json[0]["lines"]
         .as_array()
         .unwrap()

@@ -212,7 +212,8 @@ pub struct Detector {
 /// `python/tplsd/models/default.onnx` in the repository (or `tplsd/models/default.onnx` inside the
 /// installed Python package), with [`Detector::builder`].
 #[cfg(feature = "default-model")]
-pub const DEFAULT_MODEL: &[u8] = include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../python/tplsd/models/default.onnx"));
+pub const DEFAULT_MODEL: &[u8] =
+    include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../python/tplsd/models/default.onnx"));
 
 /// The raw outputs of one model run, by output name.
 pub type Outputs = HashMap<String, ArrayD<f32>>;
