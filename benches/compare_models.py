@@ -35,7 +35,7 @@ from tqdm import tqdm
 import tplsd
 import tplsd.metrics as M
 from tplsd.io import load_ground_truth
-from tplsd.synth import render
+from tplsd.synth import render, rescale_lines
 
 SYNTH_SEED = 2_000_000_000
 FH_THRESHOLDS = [round(0.01 * i, 2) for i in range(1, 100)]
@@ -53,10 +53,7 @@ def lsd_method():
         lines, _, _, nfa = lsd.detect(g)
         if lines is None:
             return np.zeros((0, 4)), np.zeros(0)
-        lines = lines.reshape(-1, 4).astype(np.float64)
-        # pixel-centre convention: x_img = (x + 0.5) * w / 320 - 0.5
-        f = np.array([w / 320, h / 320] * 2)
-        lines = (lines + 0.5) * f - 0.5
+        lines = rescale_lines(lines.reshape(-1, 4).astype(np.float64), w / 320, h / 320)
         nfa = nfa.reshape(-1).astype(np.float64)
         return lines, nfa / (nfa + 10.0)
 

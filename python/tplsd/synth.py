@@ -545,8 +545,8 @@ def _compose(cv: _Canvas, background: _Paint):
     bounds = np.r_[start, len(flat)]
     means = {}  # mean colour of each surface, for the contrast test
     paints = {0: background, **{i + 1: p for i, p in enumerate(cv.paints)}}
-    for k, (d, *_rest) in enumerate(cv.distractors):
-        paints[DISTRACTOR + k] = _rest[4]
+    for k, (*_, paint, _seed) in enumerate(cv.distractors):
+        paints[DISTRACTOR + k] = paint
     for n, sid in enumerate(uniq):
         idx = order[bounds[n]:bounds[n + 1]]
         p = paints[int(sid)]
@@ -745,6 +745,13 @@ def _snap(seg, e, p0, u, t0, t1, length, tol=1.5):
         return float(cand[k]) if abs(cand[k] - x) <= tol else x
 
     return nearest(t0), nearest(t1)
+
+
+def rescale_lines(lines: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Segments ``(N, 4)`` of an image scaled by ``(sx, sy)``, in tplsd's pixel-centre convention:
+    ``x' = (x + 0.5) * sx - 0.5``."""
+    lines = np.asarray(lines)
+    return (lines + 0.5) * np.array([sx, sy, sx, sy], lines.dtype) - 0.5
 
 
 def clip_lines(lines: np.ndarray, w: int, h: int, min_length: float = 0.0, *, return_index: bool = False):

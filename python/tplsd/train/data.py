@@ -29,7 +29,7 @@ from PIL import Image
 from .. import _core
 from ..decoding import encode
 from ..io import load_ground_truth
-from ..synth import clip_lines, render
+from ..synth import clip_lines, render, rescale_lines
 
 
 @dataclass
@@ -109,9 +109,7 @@ def make_sample(image: np.ndarray, lines: np.ndarray, input_size: int, map_size:
     lines = np.asarray(lines, np.float32).reshape(-1, 4)
     s = int(input_size)
     if (w, h) != (s, s):
-        # Pixel-centre convention: x' = (x + 0.5) * s / w - 0.5.
-        fx, fy = s / w, s / h
-        lines = (lines + 0.5) * np.array([fx, fy, fx, fy], np.float32) - 0.5
+        lines = rescale_lines(lines, s / w, s / h)
     x = _core.preprocess(np.ascontiguousarray(image), "tplsd", (s, s))[0]
     m = map_size or s
     t = encode(lines, (s, s), (m, m), sigma=sigma)
@@ -215,8 +213,7 @@ class LineDataset(torch.utils.data.Dataset):
         lines = np.asarray(r["lines"], np.float64).reshape(-1, 4)
         h, w = image.shape[:2]
         if (r["width"], r["height"]) != (w, h):
-            f = np.array([w / r["width"], h / r["height"]] * 2)
-            lines = (lines + 0.5) * f - 0.5
+            lines = rescale_lines(lines, w / r["width"], h / r["height"])
         return image, lines, r["filename"]
 
     def __getitem__(self, i: int):
