@@ -134,9 +134,9 @@ def test_epoch_sampler_splits_and_resumes():
 
 
 def test_bundled_configs_load_and_build():
-    assert {"default", "lite", "res34", "hg", "tiny"} <= set(list_configs())
+    assert {"default", "default-finetune", "lite", "res34", "hg", "tiny"} <= set(list_configs())
     from tplsd.train.trainer import build_model
-    for name in ("lite", "res34", "hg", "tiny", "default"):
+    for name in ("lite", "res34", "hg", "tiny", "default", "default-finetune"):
         cfg = load_config(name)
         assert cfg["model"]["name"] in ("lite", "res34", "hg", "tiny")
         m = build_model(load_config(name, ["model.input_size=64"]))
@@ -204,6 +204,25 @@ def test_resume_may_reschedule(tmp_path):
     logs = [json.loads(l) for l in (tmp_path / "log.jsonl").read_text().splitlines()]
     lrs = [(e["epoch"], e["lr"]) for e in logs if e["kind"] == "train"]
     assert lrs == [(0, 1e-3), (0, 1e-3), (1, pytest.approx(1e-4)), (1, pytest.approx(1e-4))]
+
+
+def test_init_fine_tunes_from_a_checkpoint(tmp_path):
+    """model.init starts from a checkpoint's weights with a fresh optimiser and epoch count; at
+    lr 0 the weights stay the checkpoint's (BatchNorm statistics aside), without init they do not."""
+    train(small(1), tmp_path / "a", progress=False)
+    a = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
+    weights = [k for k in a["model"] if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    train(small(1, f"model.init='{tmp_path / 'a' / 'last.pt'}'", "optim.lr=0.0"), tmp_path / "b", progress=False)
+    b = torch.load(tmp_path / "b" / "last.pt", weights_only=False)
+    assert (b["epoch"], b["step"]) == (1, 2)
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in weights)
+    train(small(1, "optim.lr=0.0", "run.seed=1"), tmp_path / "c", progress=False)
+    c = torch.load(tmp_path / "c" / "last.pt", weights_only=False)
+    assert not all(torch.equal(a["model"][k], c["model"][k]) for k in weights)
+    with pytest.raises(FileNotFoundError, match="model.init = '.*nope.pt': no such checkpoint"):
+        train(small(1, f"model.init='{tmp_path / 'nope.pt'}'"), tmp_path / "d", progress=False)
+    with pytest.raises(ValueError, match="does not fit the configured model"):
+        train(small(1, "model.name='hg'", f"model.init='{tmp_path / 'a' / 'last.pt'}'"), tmp_path / "e", progress=False)
 
 
 def test_cli_train_and_export(tmp_path, capsys):

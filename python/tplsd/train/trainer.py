@@ -44,7 +44,7 @@ CONFIG_DIR = Path(__file__).parent / "configs"
 
 #: Every setting and its default; a config file overrides some of them.
 DEFAULTS: Dict[str, Dict[str, Any]] = {
-    "model": {"name": "tiny", "input_size": 320, "options": {}},
+    "model": {"name": "tiny", "input_size": 320, "options": {}, "init": ""},  # init: a checkpoint to fine-tune
     "data": {
         "train": "synth",  # "synth", or annotations readable by tplsd.io.load_ground_truth
         "train_images": "",  # image folder for the annotations (default: beside them)
@@ -137,6 +137,25 @@ def dump_config(cfg: Dict[str, Any]) -> str:
 
 def build_model(cfg: Dict[str, Any]):
     return create_model(cfg["model"]["name"], input_size=int(cfg["model"]["input_size"]), **cfg["model"]["options"])
+
+
+def init_weights(model: torch.nn.Module, path: os.PathLike) -> None:
+    """Load the weights of checkpoint ``path`` (from :func:`train`) into ``model`` to fine-tune it:
+    a fresh optimiser, schedule and epoch count, unlike ``--resume``."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"model.init = {str(path)!r}: no such checkpoint")
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(ckpt, dict) or "model" not in ckpt:
+        raise ValueError(f"model.init = {str(path)!r}: not a checkpoint written by tplsd train")
+    mine = model.state_dict()
+    wrong = [f"{k} {tuple(v.shape)} (model {tuple(mine[k].shape) if k in mine else 'missing'})"
+             for k, v in ckpt["model"].items() if k not in mine or mine[k].shape != v.shape]
+    missing = [k for k in mine if k not in ckpt["model"]]
+    if wrong or missing:
+        raise ValueError(f"model.init = {str(path)!r} does not fit the configured model: "
+                         + "; ".join((wrong + [f"{k} missing from the checkpoint" for k in missing])[:5]))
+    model.load_state_dict(ckpt["model"])
 
 
 def _dataset(cfg, which: str, seed: int, stride: int):
@@ -276,6 +295,8 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
     amp = bool(run["amp"]) and cuda
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
     epoch, pos, step, best = 0, 0, 0, -1.0
+    if resume is None and cfg["model"]["init"]:
+        init_weights(model, cfg["model"]["init"])
     if resume is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
