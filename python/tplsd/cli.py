@@ -277,7 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("train", help="train a TP-LSD model (needs tplsd[train])",
                        description="Train a TP-LSD network. CONFIG is a TOML file or a bundled config "
-                                   "(default, lite, res34, hg, tiny). Multi-GPU or multi-node: run under "
+                                   "(default, default-finetune, lite, res34, hg, tiny). To fine-tune a checkpoint "
+                                   "rather than resume it: --set model.init='CKPT'. Multi-GPU or multi-node: run under "
                                    "torchrun, e.g. torchrun --nproc_per_node 4 -m tplsd train --config lite ...")
     t.add_argument("--config", required=True, help="TOML config file or bundled config name")
     t.add_argument("--data", help="training annotations (Wireframe/HAWP JSON, tplsd synth JSON, YorkUrban "
@@ -286,7 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--val", help="validation annotations, 'synth', or '' for none (sets data.val)")
     t.add_argument("--val-images", help="image folder for --val")
     t.add_argument("--out", default="runs/train", help="run directory: checkpoints, log.jsonl, tb/ (default runs/train)")
-    t.add_argument("--resume", metavar="CKPT", help="continue from a checkpoint; 'auto': OUT/last.pt if it exists")
+    t.add_argument("--resume", metavar="CKPT", help="continue from a checkpoint (same run: optimiser, schedule, data order); "
+                                                  "'auto': OUT/last.pt if it exists")
     t.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override a config value (repeatable), e.g. --set optim.epochs=10")
     t.set_defaults(func=_cmd_train)
