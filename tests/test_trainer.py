@@ -233,6 +233,7 @@ def test_cli_train_and_export(tmp_path, capsys):
     assert main(args) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["sAP10"] >= 0
     assert main(["export", str(out / "last.pt"), str(tmp_path / "m.onnx"), "--input-size", "64", "--threshold", "0.2"]) == 0
+    assert not (tmp_path / "m.onnx.data").exists()  # one self-contained file, no stale weights beside it
     det = tplsd.Detector(tmp_path / "m.onnx")
     assert det.input_size == (64, 64) and det.spec["decode"]["threshold"] == 0.2 and det.spec["family"] == "tplsd-tiny"
     model, _ = load_checkpoint(out / "last.pt")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import warnings
+from pathlib import Path
 from typing import Optional
 
 import torch
@@ -56,4 +57,9 @@ def export_onnx(model, path: os.PathLike, *, family: Optional[str] = None, decod
     m = onnx.load(os.fspath(path))
     m.metadata_props.add(key="tplsd_spec", value=json.dumps(spec))
     onnx.save(m, os.fspath(path))
+    # The exporter may write the weights beside the model as PATH.data; onnx.save above stored
+    # them inline (one self-contained file), so that copy is stale.
+    stale = Path(os.fspath(path) + ".data")
+    if stale.exists():
+        stale.unlink()
     return spec
