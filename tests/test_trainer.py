@@ -221,6 +221,9 @@ def test_init_fine_tunes_from_a_checkpoint(tmp_path):
     assert not all(torch.equal(a["model"][k], c["model"][k]) for k in weights)
     with pytest.raises(FileNotFoundError, match="model.init = '.*nope.pt': no such checkpoint"):
         train(small(1, f"model.init='{tmp_path / 'nope.pt'}'"), tmp_path / "d", progress=False)
+    (tmp_path / "x.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="x.pt: not a readable tplsd checkpoint"):
+        train(small(1, f"model.init='{tmp_path / 'x.pt'}'"), tmp_path / "f", progress=False)
     with pytest.raises(ValueError, match="does not fit the configured model"):
         train(small(1, "model.name='hg'", f"model.init='{tmp_path / 'a' / 'last.pt'}'"), tmp_path / "e", progress=False)
 

@@ -145,9 +145,7 @@ def init_weights(model: torch.nn.Module, path: os.PathLike) -> None:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"model.init = {str(path)!r}: no such checkpoint")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(ckpt, dict) or "model" not in ckpt:
-        raise ValueError(f"model.init = {str(path)!r}: not a checkpoint written by tplsd train")
+    ckpt = read_checkpoint(path)
     mine = model.state_dict()
     wrong = [f"{k} {tuple(v.shape)} (model {tuple(mine[k].shape) if k in mine else 'missing'})"
              for k, v in ckpt["model"].items() if k not in mine or mine[k].shape != v.shape]
@@ -263,7 +261,7 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
     if resume is not None:
-        ckpt = torch.load(resume, map_location="cpu", weights_only=False)
+        ckpt = read_checkpoint(resume)
         saved = ckpt["config"]
         for key in ("epochs", "milestones"):  # a resumed run may be lengthened or rescheduled
             saved["optim"][key] = cfg["optim"][key]
@@ -396,8 +394,9 @@ def _finish(world: int) -> None:
         torch.distributed.destroy_process_group()
 
 
-def load_checkpoint(path: os.PathLike):
-    """The model of a checkpoint written by :func:`train`, in eval mode, and its config."""
+def read_checkpoint(path: os.PathLike) -> Dict[str, Any]:
+    """A checkpoint written by :func:`train`, as a dict (``model``, ``config``, ...), on the CPU;
+    ``ValueError`` naming the file when it is not one."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except FileNotFoundError:
@@ -406,6 +405,12 @@ def load_checkpoint(path: os.PathLike):
         raise ValueError(f"{path}: not a readable tplsd checkpoint ({type(e).__name__}: {str(e)[:200]})") from None
     if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
         raise ValueError(f"{path}: not a tplsd checkpoint (no 'model' and 'config')")
+    return ckpt
+
+
+def load_checkpoint(path: os.PathLike):
+    """The model of a checkpoint written by :func:`train`, in eval mode, and its config."""
+    ckpt = read_checkpoint(path)
     model = build_model(ckpt["config"])
     model.load_state_dict(ckpt["model"])
     return model.eval(), ckpt["config"]
