@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import warnings
-from pathlib import Path
 from typing import Optional
 
 import torch
@@ -52,14 +51,10 @@ def export_onnx(model, path: os.PathLike, *, family: Optional[str] = None, decod
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(_Outputs(model), (x,), os.fspath(path), opset_version=19, dynamo=True, dynamic_shapes=shapes,
-                          input_names=["image"], output_names=["root", "disp", "line"], verbose=False)
+                          input_names=["image"], output_names=["root", "disp", "line"], verbose=False,
+                          external_data=False)  # one self-contained file, no PATH.data beside it
     spec = model_spec(model, family, decode)
     m = onnx.load(os.fspath(path))
     m.metadata_props.add(key="tplsd_spec", value=json.dumps(spec))
     onnx.save(m, os.fspath(path))
-    # The exporter may write the weights beside the model as PATH.data; onnx.save above stored
-    # them inline (one self-contained file), so that copy is stale.
-    stale = Path(os.fspath(path) + ".data")
-    if stale.exists():
-        stale.unlink()
     return spec

@@ -146,14 +146,10 @@ def init_weights(model: torch.nn.Module, path: os.PathLike) -> None:
     if not path.exists():
         raise FileNotFoundError(f"model.init = {str(path)!r}: no such checkpoint")
     ckpt = read_checkpoint(path)
-    mine = model.state_dict()
-    wrong = [f"{k} {tuple(v.shape)} (model {tuple(mine[k].shape) if k in mine else 'missing'})"
-             for k, v in ckpt["model"].items() if k not in mine or mine[k].shape != v.shape]
-    missing = [k for k in mine if k not in ckpt["model"]]
-    if wrong or missing:
-        raise ValueError(f"model.init = {str(path)!r} does not fit the configured model: "
-                         + "; ".join((wrong + [f"{k} missing from the checkpoint" for k in missing])[:5]))
-    model.load_state_dict(ckpt["model"])
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:  # torch lists the missing, unexpected and mis-shaped weights
+        raise ValueError(f"model.init = {str(path)!r} does not fit the configured model: {str(e)[:1000]}") from None
 
 
 def _dataset(cfg, which: str, seed: int, stride: int):
@@ -293,8 +289,6 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
     amp = bool(run["amp"]) and cuda
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
     epoch, pos, step, best = 0, 0, 0, -1.0
-    if resume is None and cfg["model"]["init"]:
-        init_weights(model, cfg["model"]["init"])
     if resume is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
@@ -307,6 +301,8 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
         scaler.load_state_dict(ckpt["scaler"])
         epoch, pos, step, best = ckpt["epoch"], ckpt["batch"], ckpt["step"], ckpt.get("best", -1.0)
         torch.set_rng_state(ckpt["torch_rng"])
+    elif cfg["model"]["init"]:
+        init_weights(model, cfg["model"]["init"])
     net = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local] if cuda else None)
