@@ -134,9 +134,9 @@ def test_epoch_sampler_splits_and_resumes():
 
 
 def test_bundled_configs_load_and_build():
-    assert {"default", "default-finetune", "lite", "res34", "hg", "tiny"} <= set(list_configs())
+    assert {"default", "default-finetune", "default-zoom", "default-zoom2", "lite", "res34", "hg", "tiny"} <= set(list_configs())
     from tplsd.train.trainer import build_model
-    for name in ("lite", "res34", "hg", "tiny", "default", "default-finetune"):
+    for name in ("lite", "res34", "hg", "tiny", "default", "default-finetune", "default-zoom", "default-zoom2"):
         cfg = load_config(name)
         assert cfg["model"]["name"] in ("lite", "res34", "hg", "tiny")
         m = build_model(load_config(name, ["model.input_size=64"]))
