@@ -133,6 +133,14 @@ def test_epoch_sampler_splits_and_resumes():
     assert all(len(p) == 3 for p in parts) and len(set(sum(parts, []))) == 9
 
 
+def test_train_help_names_every_bundled_config(capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "1000")  # no wrapping, which could split a name at its hyphen
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = capsys.readouterr().out
+    assert f"bundled config ({', '.join(list_configs())})" in text
+
+
 def test_bundled_configs_load_and_build():
     assert {"default", "default-finetune", "default-zoom", "default-zoom2", "lite", "res34", "hg", "tiny"} <= set(list_configs())
     from tplsd.train.trainer import build_model

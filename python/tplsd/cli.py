@@ -235,6 +235,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
+    from .train import list_configs
 
     p = argparse.ArgumentParser(prog="tplsd", description="Line segment detection with TP-LSD tri-points.")
     p.add_argument("--version", action="version", version=f"tplsd {__version__}")
@@ -277,8 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("train", help="train a TP-LSD model (needs tplsd[train])",
                        description="Train a TP-LSD network. CONFIG is a TOML file or a bundled config "
-                                   "(default, default-finetune, default-zoom, default-zoom2, lite, res34, hg, "
-                                   "tiny). To fine-tune a checkpoint "
+                                   f"({', '.join(list_configs())}). To fine-tune a checkpoint "
                                    "rather than resume it: --set model.init='CKPT'. Multi-GPU or multi-node: run under "
                                    "torchrun, e.g. torchrun --nproc_per_node 4 -m tplsd train --config lite ...")
     t.add_argument("--config", required=True, help="TOML config file or bundled config name")

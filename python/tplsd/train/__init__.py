@@ -7,3 +7,15 @@ tensorboard).
 - :mod:`tplsd.train.trainer`: the loop behind ``tplsd train`` (configs, checkpoints, DDP);
 - :mod:`tplsd.train.export`: ONNX export with the model's spec in its metadata.
 """
+
+from pathlib import Path
+from typing import List
+
+#: The bundled TOML configs (``tplsd train --config NAME``).
+CONFIG_DIR = Path(__file__).parent / "configs"
+
+
+def list_configs() -> List[str]:
+    """The names of the bundled configs, sorted. Kept here, free of torch, so ``tplsd --help``
+    can list them without importing the training stack."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))

@@ -24,7 +24,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 import torch
@@ -40,7 +40,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-CONFIG_DIR = Path(__file__).parent / "configs"
+from . import CONFIG_DIR, list_configs
 
 #: Every setting and its default; a config file overrides some of them.
 DEFAULTS: Dict[str, Dict[str, Any]] = {
@@ -74,8 +74,8 @@ def load_config(config: Optional[str] = None, overrides: Sequence[str] = ()) -> 
         if not path.exists() and (CONFIG_DIR / f"{config}.toml").exists():
             path = CONFIG_DIR / f"{config}.toml"
         if not path.exists():
-            names = sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
-            raise FileNotFoundError(f"config {config!r} is neither a file nor a bundled config ({', '.join(names)})")
+            raise FileNotFoundError(f"config {config!r} is neither a file nor a bundled config "
+                                    f"({', '.join(list_configs())})")
         try:
             data = tomllib.loads(path.read_text())
         except tomllib.TOMLDecodeError as e:
@@ -410,7 +410,3 @@ def load_checkpoint(path: os.PathLike):
     model = build_model(ckpt["config"])
     model.load_state_dict(ckpt["model"])
     return model.eval(), ckpt["config"]
-
-
-def list_configs() -> List[str]:
-    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
