@@ -45,3 +45,26 @@ def test_encode_rejects_bad_input():
     with pytest.raises(tplsd.InvalidValueError):
         tplsd.encode([[0, 0, 1, 1]], (0, 10), (10, 10))
     assert len(tplsd.encode(np.zeros((0, 4)), (10, 10), (10, 10))["segments"]) == 0
+
+
+def test_along_targets_let_any_root_on_the_segment_decode_it_and_dedupe_keeps_one():
+    """With along_radius, every pixel near a segment points at both of its endpoints; decoding a
+    root map that peaks anywhere along it gives the segment once when dedupe is on."""
+    lines = np.array([[4, 10, 36, 10], [20, 2, 20, 8]], np.float32)  # a T junction, map = image
+    t = tplsd.encode(lines, (40, 24), (24, 40), along_radius=1.0, along_weight=0.25)
+    plain = tplsd.encode(lines, (40, 24), (24, 40))
+    np.testing.assert_array_equal(t["root"], plain["root"])
+    assert set(np.unique(t["disp_mask"])) == {0.0, 0.25, 1.0}
+    assert (t["disp_mask"] > 0).sum() > (plain["disp_mask"] > 0).sum()
+    root = np.zeros((24, 40), np.float32)
+    for x, score in [(8, 0.9), (16, 0.8), (30, 0.7)]:  # roots away from the midpoint (20, 10)
+        root[10, x] = score
+    got, scores = tplsd.decode(root, t["disp"], threshold=0.5)
+    np.testing.assert_allclose(got, np.repeat(lines[:1], 3, axis=0), atol=1e-5)
+    got, scores = tplsd.decode(root, t["disp"], threshold=0.5, dedupe=1.0)
+    np.testing.assert_allclose(got, lines[:1], atol=1e-5)
+    assert scores.tolist() == [pytest.approx(0.9)]
+    with pytest.raises(tplsd.InvalidValueError, match="dedupe"):
+        tplsd.decode(root, t["disp"], dedupe=-1.0)
+    with pytest.raises(tplsd.InvalidValueError):
+        tplsd.encode(lines, (40, 24), (24, 40), along_radius=-1.0)

@@ -82,6 +82,15 @@ def test_clip_lines_drops_short_and_outside():
     np.testing.assert_allclose(l, [[0, 5, 50, 5], [10, 0, 10, 47]])
 
 
+def test_make_sample_passes_the_target_settings():
+    image, lines = picture(120, 90)
+    plain, along = make_sample(image, lines, 60), make_sample(image, lines, 60, None, {"along_radius": 1.0})
+    np.testing.assert_array_equal(plain["root"], along["root"])
+    assert (along["disp_mask"] > 0).sum() > (plain["disp_mask"] > 0).sum()
+    d = SynthDataset(2, 48, seed=3, targets={"along_radius": 1.0, "along_weight": 0.5})
+    assert 0.5 in np.unique(d[0]["disp_mask"])
+
+
 def test_make_sample_scales_lines_and_encodes():
     image, lines = picture(120, 90)
     s = make_sample(image, lines, 60)
@@ -142,9 +151,11 @@ def test_train_help_names_every_bundled_config(capsys, monkeypatch):
 
 
 def test_bundled_configs_load_and_build():
-    assert {"default", "default-finetune", "default-zoom", "default-zoom2", "lite", "res34", "hg", "tiny"} <= set(list_configs())
+    names = ("lite", "res34", "hg", "tiny", "default", "default-finetune", "default-zoom", "default-zoom2",
+             "default-along")
+    assert set(names) <= set(list_configs())
     from tplsd.train.trainer import build_model
-    for name in ("lite", "res34", "hg", "tiny", "default", "default-finetune", "default-zoom", "default-zoom2"):
+    for name in names:
         cfg = load_config(name)
         assert cfg["model"]["name"] in ("lite", "res34", "hg", "tiny")
         m = build_model(load_config(name, ["model.input_size=64"]))
@@ -159,7 +170,9 @@ def test_bundled_configs_load_and_build():
         load_config(None, ["epochs"])
     with pytest.raises(FileNotFoundError, match="neither a file nor a bundled config"):
         load_config("nope")
-    assert set(DEFAULTS) == {"model", "data", "augment", "optim", "loss", "run", "decode"}
+    assert set(DEFAULTS) == {"model", "data", "augment", "optim", "loss", "run", "targets", "decode"}
+    assert load_config("default-along")["targets"] == {"sigma": 1.0, "window": 5, "along_radius": 1.0,
+                                                       "along_weight": 0.5}
 
 
 SMALL = ["model.input_size=48", "data.synth_length=8", "data.val_length=4", "optim.batch_size=4", "run.workers=0",
@@ -254,9 +267,15 @@ def test_cli_train_and_export(tmp_path, capsys):
         o = model(torch.from_numpy(det.preprocess(img)))
     r = det.run(img)
     assert max(float(np.abs(o[k].numpy() - r[k]).max()) for k in ("root", "disp", "line")) < 1e-4
-    assert main(["export", str(out / "last.pt"), str(tmp_path / "c.onnx"), "--calibrate"]) == 0
-    t = tplsd.Detector(tmp_path / "c.onnx").spec["decode"]["threshold"]
-    assert 0 < t < 1 and "calibrated threshold" in capsys.readouterr().err
+    assert main(["export", str(out / "last.pt"), str(tmp_path / "c.onnx"), "--calibrate", "--dedupe", "1.5"]) == 0
+    d = tplsd.Detector(tmp_path / "c.onnx").spec["decode"]
+    assert 0 < d["threshold"] < 1 and d["dedupe"] == 1.5 and "calibrated threshold" in capsys.readouterr().err
+    # A checkpoint written before the targets and decode.dedupe settings existed still loads.
+    ck = torch.load(out / "last.pt", weights_only=False)
+    del ck["config"]["targets"], ck["config"]["decode"]["dedupe"]
+    torch.save(ck, tmp_path / "old.pt")
+    _, cfg = load_checkpoint(tmp_path / "old.pt")
+    assert cfg["targets"] == DEFAULTS["targets"] and cfg["decode"]["dedupe"] == 0.0
     # errors name the problem
     assert main(["train", "--config", "nope"]) == 2
     assert "neither a file nor a bundled config" in capsys.readouterr().err

@@ -197,6 +197,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"tplsd export: {e}", file=sys.stderr)
         return 2
+    if args.dedupe is not None:
+        cfg["decode"]["dedupe"] = args.dedupe  # calibrate with the decoding the spec will hold
     threshold = args.threshold
     if args.calibrate:
         from .train.trainer import calibrate_threshold
@@ -209,7 +211,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
         print(f"calibrated threshold {threshold:.4f} (best sF10 on the validation set)", file=sys.stderr)
     if args.input_size:
         model.cfg.input_size = int(args.input_size)
-    decode = {k: v for k, v in (("threshold", threshold), ("min_length", args.min_length)) if v is not None}
+    decode = {k: v for k, v in (("threshold", threshold), ("min_length", args.min_length), ("dedupe", args.dedupe))
+              if v is not None}
     spec = export_onnx(model, args.output, family=args.family or f"tplsd-{cfg['model']['name']}", decode=decode,
                        dynamic=args.dynamic)
     print(f"wrote {args.output} ({Path(args.output).stat().st_size / 1e6:.1f} MB, input {spec['input_size']})",
@@ -304,6 +307,8 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--calibrate", action="store_true",
                    help="store instead the threshold at the best sF10 on the checkpoint's validation set")
     x.add_argument("--min-length", type=float, help="default minimum length (map pixels) stored in the spec")
+    x.add_argument("--dedupe", type=float, help="default dedupe distance (map pixels) stored in the spec, also used by "
+                                                "--calibrate: drop segments lying on a better one (default 0 = off)")
     x.add_argument("--family", help="model family name stored in the spec (default tplsd-<variant>)")
     x.add_argument("--dynamic", action="store_true", help="dynamic batch and input size in the graph "
                                                           "(the spec still names one input size)")

@@ -41,6 +41,7 @@ def decode(
     threshold: Optional[float] = None,
     top_k: Optional[int] = None,
     min_length: Optional[float] = None,
+    dedupe: Optional[float] = None,
     scale: Optional[Scale] = None,
     clip: Optional[bool] = None,
     canonical_order: Optional[bool] = None,
@@ -59,6 +60,9 @@ def decode(
     - ``threshold`` keep peaks with score > threshold (tplsd 0.25, mlsd 0.1)
     - ``top_k`` keep at most this many peaks, before the length filter (tplsd None, mlsd 200)
     - ``min_length`` drop segments not longer than this, in map pixels (tplsd 0 = off, mlsd 20)
+    - ``dedupe`` drop a segment whose endpoints both lie within this many map pixels of a
+      better segment kept, a duplicate or a piece of it (0 = off; for models trained with
+      ``encode(..., along_radius > 0)``, whose roots along a segment all point at its ends)
     - ``scale`` map-to-image scale, a number or ``(sx, sy)`` (1)
     - ``clip`` clip segments to ``[0, W*sx] x [0, H*sy]`` (True)
     - ``canonical_order`` start = left-most endpoint, the upper one if vertical (True)
@@ -71,7 +75,7 @@ def decode(
     ([[2.0, 8.0, 10.0, 8.0]], [0.75])
     """
     opts = _options(alpha=alpha, logits=logits, nms_kernel=nms_kernel, threshold=threshold, top_k=top_k,
-                    min_length=min_length, scale=scale, clip=clip, canonical_order=canonical_order)
+                    min_length=min_length, dedupe=dedupe, scale=scale, clip=clip, canonical_order=canonical_order)
     line = None if line is None else _f32(line, "line")
     return _core.decode(_f32(root, "root"), _f32(disp, "displacement"), line, spec, opts)
 
@@ -112,14 +116,17 @@ def decode_batch(
 
 
 def encode(lines, image_size: Tuple[float, float], map_size: Tuple[int, int] = (320, 320), *, sigma: float = 1.0,
-           window: int = 5) -> dict:
+           window: int = 5, along_radius: float = 0.0, along_weight: float = 1.0) -> dict:
     """TP-LSD training targets for segments ``lines`` ``(N, 4)`` given in pixels of an image of
     ``image_size = (width, height)``, on maps of ``map_size = (height, width)``:
 
     - ``root`` ``(H, W)``: a Gaussian (``sigma`` map pixels, truncated to ``window x window``,
       peak 1) at each midpoint's nearest pixel;
     - ``disp`` ``(4, H, W)`` and ``disp_mask`` ``(H, W)``: ``(start - p, end - p)`` on the window
-      around each midpoint (where windows overlap, the higher Gaussian owns the pixel);
+      around each midpoint (where windows overlap, the higher Gaussian owns the pixel), mask 1;
+      with ``along_radius > 0`` also on every other pixel within that many map pixels of a
+      segment (the nearest one owns it), mask ``along_weight``: so a root found away from the
+      midpoint still yields the whole segment (not in the paper; off by default);
     - ``line`` ``(H, W)``: the segments drawn as 1s (always including each root pixel);
     - ``segments`` ``(K, 4)``: the segments encoded, in map pixels and canonical endpoint order
       (a segment whose midpoint falls outside the map is left out).
@@ -133,5 +140,6 @@ def encode(lines, image_size: Tuple[float, float], map_size: Tuple[int, int] = (
     """
     a = np.asarray(lines, dtype=np.float32).reshape(-1, 4)
     root, disp, mask, line, segs = _core.encode(a, (float(image_size[0]), float(image_size[1])),
-                                                (int(map_size[0]), int(map_size[1])), float(sigma), int(window))
+                                                (int(map_size[0]), int(map_size[1])), float(sigma), int(window),
+                                                float(along_radius), float(along_weight))
     return {"root": root, "disp": disp, "disp_mask": mask, "line": line, "segments": segs}

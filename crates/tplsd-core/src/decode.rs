@@ -9,7 +9,9 @@
 //!    index, and the first `top_k` kept;
 //! 4. each peak `(c, r)` gives `start = (c, r) + disp[0..2]`, `end = (c, r) + disp[2..4]` in map
 //!    pixels; segments not longer than `min_length` map pixels are dropped;
-//! 5. coordinates are scaled to the image, clipped to it and put in canonical endpoint order.
+//! 5. with `dedupe > 0` (not in the paper), a segment whose two endpoints both lie within `dedupe`
+//!    map pixels of a better segment already kept is dropped as a duplicate or a piece of it;
+//! 6. coordinates are scaled to the image, clipped to it and put in canonical endpoint order.
 //!
 //! See [`crate::segment`] for the coordinate convention.
 
@@ -35,6 +37,11 @@ pub struct DecodeConfig {
     pub top_k: Option<usize>,
     /// When positive, drop segments whose length in map pixels is not greater than this.
     pub min_length: f32,
+    /// When positive, drop a segment whose two endpoints both lie within this many map pixels of
+    /// a higher-scored segment kept: a duplicate, or a piece of it. For models trained with
+    /// displacement targets along the whole segment (`EncodeConfig::along_radius`), whose roots
+    /// away from the midpoint repeat the segment. 0 disables it (TP-LSD, M-LSD).
+    pub dedupe: f32,
     /// Map-to-image scale `[sx, sy]`: image coordinate = map coordinate * scale.
     pub scale: [f32; 2],
     /// Clip segments to the image `[0, W_map * sx] x [0, H_map * sy]`, keeping their direction.
@@ -60,6 +67,7 @@ impl DecodeConfig {
             threshold: 0.25,
             top_k: None,
             min_length: 0.0,
+            dedupe: 0.0,
             scale: [1.0, 1.0],
             clip: true,
             canonical_order: true,
@@ -96,6 +104,9 @@ impl DecodeConfig {
         }
         if !(self.min_length.is_finite() && self.min_length >= 0.0) {
             return Err(Error::InvalidValue(format!("min_length must be finite and >= 0, got {}", self.min_length)));
+        }
+        if !(self.dedupe.is_finite() && self.dedupe >= 0.0) {
+            return Err(Error::InvalidValue(format!("dedupe must be finite and >= 0, got {}", self.dedupe)));
         }
         if !self.scale.iter().all(|s| s.is_finite() && *s > 0.0) {
             return Err(Error::InvalidValue(format!("scale must be finite and > 0, got {:?}", self.scale)));
@@ -459,6 +470,7 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
     sort_keys(&mut keys, row_major);
     let channels = [0, 1, 2, 3].map(|c| maps.disp.index_axis(Axis(0), c));
     let mut out = Vec::with_capacity(keys.len());
+    let mut kept: Vec<Segment> = Vec::new(); // in map pixels, for `dedupe`
     for &key in &keys {
         let (row, col) = (key_index(key) / w, key_index(key) % w);
         let d = channels.each_ref().map(|ch| ch[[row, col]]);
@@ -470,6 +482,15 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
             continue;
         }
         let (x, y) = (col as f32, row as f32);
+        if cfg.dedupe > 0.0 {
+            let m = Segment::new(x + d[0], y + d[1], x + d[2], y + d[3], key_score(key));
+            let covered =
+                |k: &Segment| k.distance_to_point(m.start) <= cfg.dedupe && k.distance_to_point(m.end) <= cfg.dedupe;
+            if kept.iter().any(covered) {
+                continue;
+            }
+            kept.push(m);
+        }
         let mut s = Segment::new(
             (x + d[0]) * cfg.scale[0],
             (y + d[1]) * cfg.scale[1],
@@ -596,5 +617,62 @@ mod tests {
         assert_eq!(s.len(), 1);
         assert_eq!(s[0].score, 0.8);
         assert!(decode(&m, &DecodeConfig { top_k: Some(0), ..cfg }).unwrap().is_empty());
+    }
+
+    /// The straightforward reference: decode without `dedupe`, then drop, in score order, every
+    /// segment both of whose endpoints lie within `d` of a segment kept before it.
+    fn dedupe_reference(all: &[Segment], d: f32) -> Vec<Segment> {
+        let mut kept: Vec<Segment> = Vec::new();
+        for s in all {
+            let near = |k: &Segment, p: glam::Vec2| {
+                let (a, b) = (k.start, k.end);
+                let t = ((p - a).dot(b - a) / (b - a).length_squared().max(1e-12)).clamp(0.0, 1.0);
+                (a + (b - a) * t - p).length() <= d
+            };
+            if !kept.iter().any(|k| near(k, s.start) && near(k, s.end)) {
+                kept.push(*s);
+            }
+        }
+        kept
+    }
+
+    #[test]
+    fn dedupe_drops_covered_segments_like_the_reference() {
+        // A horizontal segment from x = 2 to 14 on row 8, found at three roots along it, and a
+        // crossing vertical one: the pieces go, the crossing segment stays.
+        let mut root = Array2::<f32>::zeros((16, 16));
+        let mut disp = Array3::<f32>::zeros((4, 16, 16));
+        for (col, score) in [(8usize, 0.9f32), (4, 0.8), (12, 0.7)] {
+            root[[8, col]] = score;
+            disp[[0, 8, col]] = 2.0 - col as f32 + 0.3;
+            disp[[2, 8, col]] = 14.0 - col as f32 - 0.2;
+        }
+        root[[3, 6]] = 0.6;
+        disp[[1, 3, 6]] = -2.0;
+        disp[[3, 3, 6]] = 9.0;
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        let all = decode(&m, &DecodeConfig::tplsd()).unwrap();
+        assert_eq!(all.len(), 4);
+        let got = decode(&m, &DecodeConfig { dedupe: 1.0, ..DecodeConfig::tplsd() }).unwrap();
+        assert_eq!(got.iter().map(|s| s.score).collect::<Vec<_>>(), vec![0.9, 0.6]);
+        assert!(decode(&m, &DecodeConfig { dedupe: -1.0, ..DecodeConfig::tplsd() }).is_err());
+
+        // Random maps, where `dedupe` acts in map pixels (scale 1).
+        let mut state = 5u64;
+        let mut rnd = move || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 11) as f32 / (1u64 << 53) as f32
+        };
+        for _ in 0..20 {
+            let root = Array2::from_shape_fn((24, 24), |_| rnd());
+            let disp = Array3::from_shape_fn((4, 24, 24), |_| (rnd() - 0.5) * 12.0);
+            let m = Maps::new(root.view(), disp.view(), None).unwrap();
+            let cfg = DecodeConfig { nms_kernel: 1, threshold: 0.3, clip: false, ..DecodeConfig::tplsd() };
+            let all = decode(&m, &DecodeConfig { canonical_order: false, ..cfg.clone() }).unwrap();
+            let want = dedupe_reference(&all, 2.0);
+            let got = decode(&m, &DecodeConfig { dedupe: 2.0, canonical_order: false, ..cfg }).unwrap();
+            assert!(want.len() < all.len());
+            assert_eq!(got, want);
+        }
     }
 }

@@ -4,7 +4,9 @@
 //!   to a `window x window` square, peak 1 (overlapping Gaussians combine by maximum);
 //! - displacement map: `(start - p, end - p)` at every pixel `p` of the window around a midpoint,
 //!   with a mask of those pixels (where windows overlap, the segment whose Gaussian is higher there,
-//!   then the earlier one, owns the pixel);
+//!   then the earlier one, owns the pixel); with `along_radius > 0`, also at every other pixel
+//!   within that distance of a segment (the nearest segment, then the earlier one, owns it), so
+//!   that a root found away from the midpoint still points at both endpoints;
 //! - line map: the segments drawn on a zero map (1 on the nearest pixel of points every half pixel
 //!   along each segment, and always on its root pixel, which PFM gates by this map).
 //!
@@ -27,11 +29,16 @@ pub struct EncodeConfig {
     pub sigma: f32,
     /// Odd window size of the root Gaussian and the displacement targets (5).
     pub window: usize,
+    /// Also give displacement targets to every pixel within this many map pixels of a segment
+    /// (0.0: only the root windows, as in TP-LSD). Root-window pixels keep their own targets.
+    pub along_radius: f32,
+    /// The `disp_mask` value of those extra pixels: their weight in the displacement loss (1.0).
+    pub along_weight: f32,
 }
 
 impl Default for EncodeConfig {
     fn default() -> Self {
-        EncodeConfig { map_size: [320, 320], sigma: 1.0, window: 5 }
+        EncodeConfig { map_size: [320, 320], sigma: 1.0, window: 5, along_radius: 0.0, along_weight: 1.0 }
     }
 }
 
@@ -42,7 +49,8 @@ pub struct Targets {
     pub root: Array2<f32>,
     /// Displacements `(4, H, W)`: `dx_start, dy_start, dx_end, dy_end` in map pixels.
     pub disp: Array3<f32>,
-    /// 1 where `disp` holds a target, else 0 `(H, W)`.
+    /// The loss weight of each pixel's `disp` target `(H, W)`: 1 on the root windows,
+    /// `along_weight` on the pixels near a segment, 0 where there is no target.
     pub disp_mask: Array2<f32>,
     /// Line segmentation map `(H, W)`, 0 or 1.
     pub line: Array2<f32>,
@@ -59,6 +67,8 @@ pub fn encode(lines: &[[f32; 4]], image_size: [f32; 2], cfg: &EncodeConfig) -> R
         || cfg.window == 0
         || cfg.window.is_multiple_of(2)
         || !(cfg.sigma > 0.0 && cfg.sigma.is_finite())
+        || !(cfg.along_radius >= 0.0 && cfg.along_radius.is_finite())
+        || !(cfg.along_weight > 0.0 && cfg.along_weight.is_finite())
     {
         return Err(Error::InvalidValue(format!("encoder settings out of range: {cfg:?}")));
     }
@@ -108,7 +118,40 @@ pub fn encode(lines: &[[f32; 4]], image_size: [f32; 2], cfg: &EncodeConfig) -> R
         // The root pixel is on the line, whatever the sampling: PFM gates the root by this map.
         line[[cy as usize, cx as usize]] = 1.0;
     }
+    if cfg.along_radius > 0.0 {
+        encode_along(&segments, cfg, &mut disp, &mut mask);
+    }
     Ok(Targets { root, disp, disp_mask: mask, line, segments })
+}
+
+/// Displacement targets on the pixels within `along_radius` of each segment, outside the root
+/// windows (already set in `mask`); the nearest segment owns a pixel, on ties the earlier one.
+fn encode_along(segments: &[Segment], cfg: &EncodeConfig, disp: &mut Array3<f32>, mask: &mut Array2<f32>) {
+    let (h, w) = mask.dim();
+    let window = mask.mapv(|v| v > 0.0);
+    let mut best = Array2::<f32>::from_elem((h, w), f32::INFINITY);
+    let r = cfg.along_radius;
+    for s in segments {
+        let lo = |a: f32| (a - r).floor().max(0.0) as usize;
+        let (x0, y0) = (lo(s.start.x.min(s.end.x)), lo(s.start.y.min(s.end.y)));
+        let x1 = ((s.start.x.max(s.end.x) + r).ceil().max(0.0) as usize).min(w.saturating_sub(1));
+        let y1 = ((s.start.y.max(s.end.y) + r).ceil().max(0.0) as usize).min(h.saturating_sub(1));
+        for y in y0..=y1 {
+            for x in x0..=x1 {
+                let p = glam::Vec2::new(x as f32, y as f32);
+                let d = s.distance_to_point(p);
+                if window[[y, x]] || d > r || d >= best[[y, x]] {
+                    continue;
+                }
+                best[[y, x]] = d;
+                disp[[0, y, x]] = s.start.x - p.x;
+                disp[[1, y, x]] = s.start.y - p.y;
+                disp[[2, y, x]] = s.end.x - p.x;
+                disp[[3, y, x]] = s.end.y - p.y;
+                mask[[y, x]] = cfg.along_weight;
+            }
+        }
+    }
 }
 
 /// Marks every pixel the segment passes through (samples every half pixel, nearest pixel).
@@ -182,5 +225,42 @@ mod tests {
         assert!(encode(&[], [16.0, 16.0], &EncodeConfig { window: 4, ..cfg.clone() }).is_err());
         // A midpoint outside the map is dropped, not wrapped.
         assert!(encode(&[[20.0, 20.0, 30.0, 30.0]], [16.0, 16.0], &cfg).unwrap().segments.is_empty());
+    }
+
+    #[test]
+    fn along_targets_cover_the_segment_and_the_nearest_segment_owns_a_pixel() {
+        let cfg = EncodeConfig { map_size: [32, 32], along_radius: 1.0, along_weight: 0.5, ..EncodeConfig::default() };
+        // A long horizontal segment on row 8 and a vertical one on column 20 crossing it.
+        let lines = [[2.0, 8.0, 28.0, 8.0], [20.0, 2.0, 20.0, 30.0]];
+        let t = encode(&lines, [32.0, 32.0], &cfg).unwrap();
+        let plain = encode(&lines, [32.0, 32.0], &EncodeConfig { along_radius: 0.0, ..cfg.clone() }).unwrap();
+        assert_eq!(t.root, plain.root);
+        assert_eq!(t.line, plain.line);
+        for ((y, x), &m) in t.disp_mask.indexed_iter() {
+            let p = glam::Vec2::new(x as f32, y as f32);
+            let near: Vec<f32> = t.segments.iter().map(|s| s.distance_to_point(p)).collect();
+            if plain.disp_mask[[y, x]] > 0.0 {
+                // The root windows keep their targets and weight.
+                assert_eq!(m, 1.0);
+                assert_eq!(t.disp.slice(ndarray::s![.., y, x]), plain.disp.slice(ndarray::s![.., y, x]));
+                continue;
+            }
+            let owner = if near[0] <= near[1] { 0 } else { 1 };
+            if near[owner] > 1.0 {
+                assert_eq!(m, 0.0, "pixel ({x}, {y})");
+                continue;
+            }
+            assert_eq!(m, 0.5, "pixel ({x}, {y})");
+            let s = t.segments[owner];
+            let d = [s.start.x - p.x, s.start.y - p.y, s.end.x - p.x, s.end.y - p.y];
+            for (c, want) in d.iter().enumerate() {
+                assert_eq!(t.disp[[c, y, x]], *want, "pixel ({x}, {y}) channel {c}");
+            }
+        }
+        // Every pixel of the horizontal segment away from both roots now points at its ends.
+        assert!((3..=27).filter(|x| !(13..=17).contains(x)).all(|x| t.disp_mask[[8, x]] > 0.0));
+        let bad = EncodeConfig { along_radius: f32::NAN, ..cfg.clone() };
+        assert!(encode(&lines, [32.0, 32.0], &bad).is_err());
+        assert!(encode(&lines, [32.0, 32.0], &EncodeConfig { along_weight: 0.0, ..cfg }).is_err());
     }
 }

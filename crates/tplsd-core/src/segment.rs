@@ -36,6 +36,14 @@ impl Segment {
         (self.start + self.end) * 0.5
     }
 
+    /// Distance from `p` to the nearest point of the segment (its endpoints included).
+    pub fn distance_to_point(&self, p: Vec2) -> f32 {
+        let d = self.end - self.start;
+        let len2 = d.length_squared();
+        let t = if len2 > 0.0 { ((p - self.start).dot(d) / len2).clamp(0.0, 1.0) } else { 0.0 };
+        p.distance(self.start + d * t)
+    }
+
     /// `[x1, y1, x2, y2]`.
     pub fn to_array(&self) -> [f32; 4] {
         [self.start.x, self.start.y, self.end.x, self.end.y]

@@ -65,6 +65,7 @@ fn decode_config(
                 "threshold" => c.threshold = v.extract()?,
                 "top_k" => c.top_k = Some(v.extract()?),
                 "min_length" => c.min_length = v.extract()?,
+                "dedupe" => c.dedupe = v.extract()?,
                 "scale" => {
                     c.scale = match v.extract::<f32>() {
                         Ok(s) => [s, s],
@@ -446,10 +447,12 @@ fn match_pixels(
     py.detach(|| tplsd_core::metrics::heatmap::match_pixels(&pb, &gb, w, h, max_dist)).map_err(to_py)
 }
 
-/// encode(lines (N, 4) float32 in image pixels, image_size (w, h), map_size (h, w), sigma, window)
-/// -> (root, disp, disp_mask, line, segments (K, 4)): TP-LSD training targets.
+/// encode(lines (N, 4) float32 in image pixels, image_size (w, h), map_size (h, w), sigma, window,
+/// along_radius, along_weight) -> (root, disp, disp_mask, line, segments (K, 4)): TP-LSD training
+/// targets.
 #[pyfunction]
-#[pyo3(signature = (lines, image_size, map_size, sigma=1.0, window=5))]
+#[pyo3(signature = (lines, image_size, map_size, sigma=1.0, window=5, along_radius=0.0, along_weight=1.0))]
+#[allow(clippy::too_many_arguments)]
 #[allow(clippy::type_complexity)]
 fn encode<'py>(
     py: Python<'py>,
@@ -458,6 +461,8 @@ fn encode<'py>(
     map_size: (usize, usize),
     sigma: f32,
     window: usize,
+    along_radius: f32,
+    along_weight: f32,
 ) -> PyResult<(
     Bound<'py, PyArray2<f32>>,
     Bound<'py, numpy::PyArray3<f32>>,
@@ -470,7 +475,13 @@ fn encode<'py>(
         return Err(ShapeError::new_err(format!("lines have shape {:?}; expected (N, 4)", v.shape())));
     }
     let l: Vec<[f32; 4]> = v.rows().into_iter().map(|r| [r[0], r[1], r[2], r[3]]).collect();
-    let cfg = tplsd_core::encode::EncodeConfig { map_size: [map_size.0, map_size.1], sigma, window };
+    let cfg = tplsd_core::encode::EncodeConfig {
+        map_size: [map_size.0, map_size.1],
+        sigma,
+        window,
+        along_radius,
+        along_weight,
+    };
     let t = py.detach(|| tplsd_core::encode::encode(&l, [image_size.0, image_size.1], &cfg)).map_err(to_py)?;
     let (segs, _) = segments_to_numpy(py, &t.segments);
     Ok((t.root.into_pyarray(py), t.disp.into_pyarray(py), t.disp_mask.into_pyarray(py), t.line.into_pyarray(py), segs))

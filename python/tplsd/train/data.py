@@ -100,9 +100,11 @@ def _pil_affine(a, b):
 
 
 def make_sample(image: np.ndarray, lines: np.ndarray, input_size: int, map_size: Optional[int] = None,
-                sigma: float = 1.0) -> Dict[str, np.ndarray]:
+                targets: Optional[Dict[str, float]] = None) -> Dict[str, np.ndarray]:
     """Resize to ``input_size`` (aspect ratio ignored, as at inference), preprocess like
-    :class:`tplsd.Detector` and encode the targets on ``map_size`` maps (default: the input size).
+    :class:`tplsd.Detector` and encode the targets on ``map_size`` maps (default: the input size)
+    with the :func:`tplsd.encode` settings ``targets`` (``sigma``, ``window``, ``along_radius``,
+    ``along_weight``; default: the paper's).
     Returns ``image`` ``(3, S, S)`` float32, ``root``, ``disp``, ``disp_mask``, ``line`` and
     ``lines`` (the segments in input pixels)."""
     h, w = image.shape[:2]
@@ -112,7 +114,7 @@ def make_sample(image: np.ndarray, lines: np.ndarray, input_size: int, map_size:
         lines = rescale_lines(lines, s / w, s / h)
     x = _core.preprocess(np.ascontiguousarray(image), "tplsd", (s, s))[0]
     m = map_size or s
-    t = encode(lines, (s, s), (m, m), sigma=sigma)
+    t = encode(lines, (s, s), (m, m), **(targets or {}))
     return {"image": x, "root": t["root"], "disp": t["disp"], "disp_mask": t["disp_mask"], "line": t["line"],
             "lines": lines}
 
@@ -128,17 +130,18 @@ class SynthDataset(torch.utils.data.Dataset):
     """``length`` rendered scenes per epoch; item ``i`` of epoch ``e`` is scene ``seed + e * length + i``
     (call :meth:`set_epoch`), or scene ``seed + i`` in every epoch when ``fixed`` (a held-out set).
     ``render_size`` is the rendered size (default: the input size); ``map_stride`` the model's
-    input-to-output ratio (4 for ``hg``)."""
+    input-to-output ratio (4 for ``hg``); ``targets`` the encoder settings of :func:`make_sample`."""
 
     def __init__(self, length: int, input_size: int = 320, *, seed: int = 0, render_size: Optional[int] = None,
                  augment: Optional[Augment] = None, kinds: Optional[Sequence[str]] = None, fixed: bool = False,
-                 map_stride: int = 1):
+                 map_stride: int = 1, targets: Optional[Dict[str, float]] = None):
         if length < 1:
             raise ValueError(f"a synthetic dataset needs at least one scene, got length={length}")
         self.length, self.input_size, self.seed = int(length), int(input_size), int(seed)
         self.render_size = int(render_size or input_size)
         self.augment, self.kinds, self.fixed = augment, kinds, fixed
         self.map_size = self.input_size // int(map_stride)
+        self.targets = dict(targets or {})
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -160,17 +163,19 @@ class SynthDataset(torch.utils.data.Dataset):
         image, lines, _ = self.raw(i)
         if self.augment is not None:
             image, lines = self.augment(image, lines, np.random.default_rng([self.scene_seed(i), 1]))
-        return make_sample(image, lines, self.input_size, self.map_size)
+        return make_sample(image, lines, self.input_size, self.map_size, self.targets)
 
 
 class LineDataset(torch.utils.data.Dataset):
     """Images with line ground truth from ``annotations`` (any layout
     :func:`tplsd.io.load_ground_truth` reads). Images are looked up in ``images`` (default: the
     folder ``images`` beside the JSON file, else the JSON file's folder; for YorkUrban, beside each
-    ``.mat``). Lines are scaled from the annotation's ``width``/``height`` to the image read."""
+    ``.mat``). Lines are scaled from the annotation's ``width``/``height`` to the image read.
+    ``map_stride`` and ``targets`` as in :class:`SynthDataset`."""
 
     def __init__(self, annotations: os.PathLike, images: Optional[os.PathLike] = None, input_size: int = 320, *,
-                 augment: Optional[Augment] = None, seed: int = 0, map_stride: int = 1):
+                 augment: Optional[Augment] = None, seed: int = 0, map_stride: int = 1,
+                 targets: Optional[Dict[str, float]] = None):
         path = Path(annotations)
         self.records = load_ground_truth(path)
         if images is not None:
@@ -181,6 +186,7 @@ class LineDataset(torch.utils.data.Dataset):
             self.roots = [path.parent / "images", path.parent]
         self.input_size, self.augment, self.seed, self.epoch = int(input_size), augment, int(seed), 0
         self.map_size = self.input_size // int(map_stride)
+        self.targets = dict(targets or {})
         self.paths = [self._find(r["filename"]) for r in self.records]
         missing = [r["filename"] for r, p in zip(self.records, self.paths) if p is None]
         if missing:
@@ -220,7 +226,7 @@ class LineDataset(torch.utils.data.Dataset):
         image, lines, _ = self.raw(i)
         if self.augment is not None:
             image, lines = self.augment(image, lines, np.random.default_rng([self.seed, self.epoch, int(i)]))
-        return make_sample(image, lines, self.input_size, self.map_size)
+        return make_sample(image, lines, self.input_size, self.map_size, self.targets)
 
 
 class EpochSampler(torch.utils.data.Sampler):

@@ -59,9 +59,12 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
     "optim": {"lr": 1e-3, "weight_decay": 0.0, "epochs": 400, "milestones": [150, 250, 350], "gamma": 0.1,
               "batch_size": 8, "grad_clip": 0.0},
     "loss": {"root": 50.0, "disp": 1.0, "line": 20.0},
+    # tplsd.encode's settings; along_radius > 0 adds displacement targets near every segment
+    "targets": {"sigma": 1.0, "window": 5, "along_radius": 0.0, "along_weight": 1.0},
     "run": {"seed": 0, "workers": 2, "threads": 0, "amp": True, "log_every": 20, "checkpoint_every": 200,
             "val_every": 10, "device": "auto", "max_steps": 0},  # max_steps: stop (resumably) after N steps
-    "decode": {"threshold": 0.01, "alpha": 0.5},
+    # validation decoding; dedupe > 0 (map pixels) for models trained with targets.along_radius > 0
+    "decode": {"threshold": 0.01, "alpha": 0.5, "dedupe": 0.0},
 }
 
 
@@ -98,6 +101,17 @@ def load_config(config: Optional[str] = None, overrides: Sequence[str] = ()) -> 
             cur = cur[p]
         cur[parts[-1]] = parsed
         _merge(cfg, node, f"override {item!r}")
+    return cfg
+
+
+def with_defaults(saved: Dict[str, Any]) -> Dict[str, Any]:
+    """A checkpoint's config with the defaults of the settings added since it was written."""
+    cfg = copy.deepcopy(DEFAULTS)
+    for section, values in saved.items():
+        if isinstance(cfg.get(section), dict) and isinstance(values, dict):
+            cfg[section].update(values)
+        else:
+            cfg[section] = values
     return cfg
 
 
@@ -154,15 +168,16 @@ def init_weights(model: torch.nn.Module, path: os.PathLike) -> None:
 
 def _dataset(cfg, which: str, seed: int, stride: int):
     d, size = cfg["data"], int(cfg["model"]["input_size"])
-    source = d[which]
+    source, t = d[which], cfg["targets"]
     aug = Augment(**{**cfg["augment"], "scale": tuple(cfg["augment"]["scale"])}) if which == "train" else None
     render = int(d["render_size"]) or None
     if source == "synth":
         if which == "train":
-            return SynthDataset(int(d["synth_length"]), size, seed=seed, render_size=render, augment=aug, map_stride=stride)
+            return SynthDataset(int(d["synth_length"]), size, seed=seed, render_size=render, augment=aug, map_stride=stride,
+                                targets=t)
         return SynthDataset(int(d["val_length"]), size, seed=int(d["val_seed"]), fixed=True, render_size=render,
-                            map_stride=stride)
-    return LineDataset(source, d[f"{which}_images"] or None, size, augment=aug, seed=seed, map_stride=stride)
+                            map_stride=stride, targets=t)
+    return LineDataset(source, d[f"{which}_images"] or None, size, augment=aug, seed=seed, map_stride=stride, targets=t)
 
 
 def validate(model, dataset, device, cfg, batch_size: int = 8, progress: bool = False,
@@ -182,7 +197,8 @@ def validate(model, dataset, device, cfg, batch_size: int = 8, progress: bool = 
             maps = [o[n].float().cpu().numpy() for n in ("root", "disp", "line")]
             scale = size / maps[0].shape[-1]
             dec = decode_batch(maps[0][:, 0], maps[1], maps[2][:, 0], spec="tplsd", scale=scale,
-                               threshold=float(cfg["decode"]["threshold"]), alpha=float(cfg["decode"]["alpha"]))
+                               threshold=float(cfg["decode"]["threshold"]), alpha=float(cfg["decode"]["alpha"]),
+                               dedupe=float(cfg["decode"]["dedupe"]))
             preds, gts = [], []
             for (lines, scores), gt in zip(dec, batch["lines"]):
                 name = f"{k:06d}"
@@ -258,7 +274,7 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
     local = int(os.environ.get("LOCAL_RANK", "0"))
     if resume is not None:
         ckpt = read_checkpoint(resume)
-        saved = ckpt["config"]
+        saved = with_defaults(ckpt["config"])
         for key in ("epochs", "milestones"):  # a resumed run may be lengthened or rescheduled
             saved["optim"][key] = cfg["optim"][key]
         saved["run"] = cfg["run"]
@@ -405,8 +421,10 @@ def read_checkpoint(path: os.PathLike) -> Dict[str, Any]:
 
 
 def load_checkpoint(path: os.PathLike):
-    """The model of a checkpoint written by :func:`train`, in eval mode, and its config."""
+    """The model of a checkpoint written by :func:`train`, in eval mode, and its config (with the
+    defaults of settings added since the checkpoint was written)."""
     ckpt = read_checkpoint(path)
-    model = build_model(ckpt["config"])
+    cfg = with_defaults(ckpt["config"])
+    model = build_model(cfg)
     model.load_state_dict(ckpt["model"])
-    return model.eval(), ckpt["config"]
+    return model.eval(), cfg
