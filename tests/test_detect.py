@@ -83,6 +83,15 @@ def test_detect_function_and_options(mlsd_dir, wireframe):
     assert np.all(strict.scores > 0.5)
     assert np.all((r.lines[:, [0, 2]] >= 0) & (r.lines[:, [0, 2]] <= r.width))
     assert np.all((r.lines[:, [1, 3]] >= 0) & (r.lines[:, [1, 3]] <= r.height))
+    # dedupe keeps a subset, in the same order
+    fewer = tplsd.detect(path, model=model, spec="mlsd", dedupe=3.0)
+    assert 0 < len(fewer) < len(r)
+    kept = {tuple(l) for l in r.lines.tolist()}
+    assert all(tuple(l) in kept for l in fewer.lines.tolist()) and np.all(np.diff(fewer.scores) <= 0)
+    with pytest.raises(tplsd.InvalidValueError, match="dedupe"):  # at construction, not at the first call
+        tplsd.Detector(model, spec="mlsd", dedupe=float("nan"))
+    with pytest.raises(tplsd.InvalidValueError, match='unknown decoder option "treshold"'):
+        tplsd.Detector(model, spec="mlsd", treshold=0.5)
 
 
 def test_tiny_and_huge_images(mlsd512):
@@ -165,6 +174,9 @@ def test_cli_detect_reports_bad_images_and_keeps_going(mlsd_dir, wireframe, tmp_
     assert [r["filename"] for r in records] == [p.name for p in images(wireframe)[:2]]
     assert all(len(r["lines"]) == len(r["scores"]) > 10 for r in records)
     assert sorted(f.name for f in draw.iterdir()) == sorted(p.stem + ".png" for p in images(wireframe)[:2])
+    rc = cli(["detect", str(src / images(wireframe)[0].name), "--model", str(mlsd_dir / "mlsd_tiny_512_maps.onnx"),
+              "--spec", "mlsd", "--dedupe", "-1"])
+    assert rc == 2 and "dedupe must be finite and >= 0" in capsys.readouterr().err
 
 
 def test_without_a_packaged_model_the_error_says_what_to_do(tmp_path, capsys, wireframe, monkeypatch):

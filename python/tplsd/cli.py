@@ -41,7 +41,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         return 2
     try:
         det = Detector(model, args.spec, provider=args.provider, threads=args.threads,
-                       threshold=args.threshold, top_k=args.top_k, min_length=args.min_length)
+                       threshold=args.threshold, top_k=args.top_k, min_length=args.min_length, dedupe=args.dedupe)
     except TplsdError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -254,6 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--top-k", type=int, help="keep at most K segments per image (default: the spec's)")
     d.add_argument("--min-length", type=float, help="drop segments not longer than this, in map pixels "
                                                     "(default: the spec's)")
+    d.add_argument("--dedupe", type=float, help="drop segments whose endpoints both lie within D map pixels of a "
+                                                "better one, 0 = off (default: the spec's)")
     d.add_argument("--json", metavar="OUT.json", help="write [{filename, width, height, lines, scores}] "
                                                        "(the format tplsd eval reads)")
     d.add_argument("--draw", metavar="OUT_DIR", help="write an overlay PNG per image")

@@ -110,7 +110,8 @@ class Detector:
     (``"tplsd"``, ``"mlsd"``) or a JSON file; by default the spec stored in the model's metadata by
     ``tplsd export``. ``provider`` is ``"cpu"`` or ``"cuda[:N]"``; ``threads`` the ONNX Runtime
     intra-op threads (0: its default). Decoder settings given here (``threshold``, ``top_k``,
-    ``min_length``, ...) replace the spec's defaults for every call.
+    ``min_length``, ``dedupe``, ...) replace the spec's defaults for every call; a bad one raises
+    here, not at the first call.
 
     >>> det = tplsd.Detector("mlsd_tiny_512_maps.onnx", spec="mlsd")   # doctest: +SKIP
     >>> det("photo.jpg").lines.shape                                     # doctest: +SKIP
@@ -125,6 +126,7 @@ class Detector:
         else:
             self._det = _core.Detector(model_path=os.fspath(model), spec=spec, provider=provider, threads=threads)
         self.options = {k: v for k, v in options.items() if v is not None}
+        self._det.check_options(self.options)
 
     @property
     def spec(self) -> Dict[str, Any]:

@@ -295,6 +295,11 @@ impl Detector {
         (h, w)
     }
 
+    /// check_options(options): raises the error that detecting with these decoder options would.
+    fn check_options(&self, options: &Bound<'_, PyDict>) -> PyResult<()> {
+        decode_config(self.inner.spec().decode.clone(), None, Some(options)).map(|_| ())
+    }
+
     /// detect_path(path, options=None) -> (lines, scores, (width, height))
     #[pyo3(signature = (path, options=None))]
     fn detect_path<'py>(
