@@ -68,14 +68,3 @@ def test_along_targets_let_any_root_on_the_segment_decode_it_and_dedupe_keeps_on
         tplsd.decode(root, t["disp"], dedupe=-1.0)
     with pytest.raises(tplsd.InvalidValueError):
         tplsd.encode(lines, (40, 24), (24, 40), along_radius=-1.0)
-
-
-def test_root_stretch_spreads_the_root_along_the_segment_only():
-    lines = np.array([[4, 20, 44, 20]], np.float32)
-    t = tplsd.encode(lines, (48, 32), (32, 48), root_stretch=0.1)
-    plain = tplsd.encode(lines, (48, 32), (32, 48))
-    np.testing.assert_allclose(t["root"][20, 12:37], np.exp(-np.arange(-12, 13) ** 2 / 32.0), rtol=1e-6)
-    assert t["root"].max() == 1.0 and np.argmax(t["root"]) == 20 * 48 + 24
-    np.testing.assert_array_equal(t["disp_mask"], plain["disp_mask"])
-    with pytest.raises(tplsd.InvalidValueError):
-        tplsd.encode(lines, (48, 32), (32, 48), root_stretch=float("inf"))

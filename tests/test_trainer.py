@@ -151,8 +151,7 @@ def test_train_help_names_every_bundled_config(capsys, monkeypatch):
 
 
 def test_bundled_configs_load_and_build():
-    names = ("lite", "res34", "hg", "tiny", "default", "default-finetune", "default-zoom", "default-zoom2",
-             "default-stretch")
+    names = ("lite", "res34", "hg", "tiny", "default", "default-finetune", "default-zoom", "default-zoom2")
     assert set(names) <= set(list_configs())
     from tplsd.train.trainer import build_model
     for name in names:
@@ -171,8 +170,8 @@ def test_bundled_configs_load_and_build():
     with pytest.raises(FileNotFoundError, match="neither a file nor a bundled config"):
         load_config("nope")
     assert set(DEFAULTS) == {"model", "data", "augment", "optim", "loss", "run", "targets", "decode"}
-    assert load_config("default-stretch")["targets"] == {"sigma": 1.0, "window": 5, "root_stretch": 0.1,
-                                                         "along_radius": 0.0, "along_weight": 1.0}
+    assert DEFAULTS["targets"] == {"sigma": 1.0, "window": 5, "along_radius": 0.0, "along_weight": 1.0}
+    assert load_config("default", ["targets.along_radius=1.0"])["targets"]["along_radius"] == 1.0
 
 
 SMALL = ["model.input_size=48", "data.synth_length=8", "data.val_length=4", "optim.batch_size=4", "run.workers=0",

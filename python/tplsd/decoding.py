@@ -116,14 +116,12 @@ def decode_batch(
 
 
 def encode(lines, image_size: Tuple[float, float], map_size: Tuple[int, int] = (320, 320), *, sigma: float = 1.0,
-           window: int = 5, root_stretch: float = 0.0, along_radius: float = 0.0, along_weight: float = 1.0) -> dict:
+           window: int = 5, along_radius: float = 0.0, along_weight: float = 1.0) -> dict:
     """TP-LSD training targets for segments ``lines`` ``(N, 4)`` given in pixels of an image of
     ``image_size = (width, height)``, on maps of ``map_size = (height, width)``:
 
     - ``root`` ``(H, W)``: a Gaussian (``sigma`` map pixels, truncated to ``window x window``,
-      peak 1) at each midpoint's nearest pixel; with ``root_stretch > 0`` (not in the paper)
-      stretched along its segment to a sigma of ``max(sigma, root_stretch * length)`` there, in a
-      window ``window`` wide and as long as 3 of those sigmas either side;
+      peak 1) at each midpoint's nearest pixel;
     - ``disp`` ``(4, H, W)`` and ``disp_mask`` ``(H, W)``: ``(start - p, end - p)`` on the window
       around each midpoint (where windows overlap, the higher Gaussian owns the pixel), mask 1;
       with ``along_radius > 0`` also on every other pixel within that many map pixels of a
@@ -143,5 +141,5 @@ def encode(lines, image_size: Tuple[float, float], map_size: Tuple[int, int] = (
     a = np.asarray(lines, dtype=np.float32).reshape(-1, 4)
     root, disp, mask, line, segs = _core.encode(a, (float(image_size[0]), float(image_size[1])),
                                                 (int(map_size[0]), int(map_size[1])), float(sigma), int(window),
-                                                float(root_stretch), float(along_radius), float(along_weight))
+                                                float(along_radius), float(along_weight))
     return {"root": root, "disp": disp, "disp_mask": mask, "line": line, "segments": segs}

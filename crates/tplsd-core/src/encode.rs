@@ -1,8 +1,7 @@
 //! Training targets from ground-truth segments, TP-LSD's tri-point encoding (the paper, section 3):
 //!
 //! - root map: each midpoint marked at its nearest map pixel and smoothed by a Gaussian truncated
-//!   to a `window x window` square, peak 1 (overlapping Gaussians combine by maximum); with
-//!   `root_stretch > 0`, long segments get a Gaussian stretched along them (not in the paper);
+//!   to a `window x window` square, peak 1 (overlapping Gaussians combine by maximum);
 //! - displacement map: `(start - p, end - p)` at every pixel `p` of the window around a midpoint,
 //!   with a mask of those pixels (where windows overlap, the segment whose Gaussian is higher there,
 //!   then the earlier one, owns the pixel); with `along_radius > 0`, also at every other pixel
@@ -30,12 +29,6 @@ pub struct EncodeConfig {
     pub sigma: f32,
     /// Odd window size of the root Gaussian and the displacement targets (5).
     pub window: usize,
-    /// Stretch each root Gaussian along its segment: sigma along it `max(sigma, root_stretch *
-    /// length)`, truncated at 3 of those sigmas and `window` across (0.0: the paper's round
-    /// Gaussian in a square window). Displacement targets stay on the square window. For a
-    /// network that cannot place a long segment's midpoint to a pixel: its root map may then fall
-    /// off smoothly along the segment, without maxima away from the midpoint.
-    pub root_stretch: f32,
     /// Also give displacement targets to every pixel within this many map pixels of a segment
     /// (0.0: only the root windows, as in TP-LSD). Root-window pixels keep their own targets.
     pub along_radius: f32,
@@ -45,14 +38,7 @@ pub struct EncodeConfig {
 
 impl Default for EncodeConfig {
     fn default() -> Self {
-        EncodeConfig {
-            map_size: [320, 320],
-            sigma: 1.0,
-            window: 5,
-            root_stretch: 0.0,
-            along_radius: 0.0,
-            along_weight: 1.0,
-        }
+        EncodeConfig { map_size: [320, 320], sigma: 1.0, window: 5, along_radius: 0.0, along_weight: 1.0 }
     }
 }
 
@@ -81,7 +67,6 @@ pub fn encode(lines: &[[f32; 4]], image_size: [f32; 2], cfg: &EncodeConfig) -> R
         || cfg.window == 0
         || cfg.window.is_multiple_of(2)
         || !(cfg.sigma > 0.0 && cfg.sigma.is_finite())
-        || !(cfg.root_stretch >= 0.0 && cfg.root_stretch.is_finite())
         || !(cfg.along_radius >= 0.0 && cfg.along_radius.is_finite())
         || !(cfg.along_weight > 0.0 && cfg.along_weight.is_finite())
     {
@@ -95,7 +80,6 @@ pub fn encode(lines: &[[f32; 4]], image_size: [f32; 2], cfg: &EncodeConfig) -> R
     let mut disp = Array3::<f32>::zeros((4, h, w));
     let mut mask = Array2::<f32>::zeros((h, w));
     let mut line = Array2::<f32>::zeros((h, w));
-    let mut owner = Array2::<f32>::zeros((h, w)); // the Gaussian value of each disp pixel's segment
     let mut segments = Vec::with_capacity(lines.len());
     let r = (cfg.window / 2) as isize;
     for (i, l) in lines.iter().enumerate() {
@@ -109,39 +93,24 @@ pub fn encode(lines: &[[f32; 4]], image_size: [f32; 2], cfg: &EncodeConfig) -> R
             continue;
         }
         segments.push(s);
-        // Stretched along the segment: sigma_a along it, the window as long as 3 sigma_a.
-        let sigma_a = (cfg.root_stretch * s.length()).max(cfg.sigma);
-        let stretched = sigma_a > cfg.sigma;
-        let ra = if stretched { (3.0 * sigma_a).ceil() as isize } else { r };
-        let u = if stretched { (s.end - s.start) / s.length() } else { glam::Vec2::X };
-        let reach = ra.max(r);
-        for dy in -reach..=reach {
-            for dx in -reach..=reach {
+        for dy in -r..=r {
+            for dx in -r..=r {
                 let (x, y) = (cx + dx, cy + dy);
                 if x < 0 || y < 0 || x >= w as isize || y >= h as isize {
                     continue;
                 }
                 let (xu, yu) = (x as usize, y as usize);
-                let g = if stretched {
-                    let (a, c) = (dx as f32 * u.x + dy as f32 * u.y, dy as f32 * u.x - dx as f32 * u.y);
-                    if a.abs() > ra as f32 || c.abs() > r as f32 + 0.5 {
-                        continue;
-                    }
-                    (-(a * a) / (2.0 * sigma_a * sigma_a) - c * c / (2.0 * cfg.sigma * cfg.sigma)).exp()
-                } else {
-                    (-((dx * dx + dy * dy) as f32) / (2.0 * cfg.sigma * cfg.sigma)).exp()
-                };
-                root[[yu, xu]] = root[[yu, xu]].max(g);
-                // Displacements on the square window only. A free pixel, or a strictly higher
-                // Gaussian: so on equal values the earlier segment keeps the pixel.
-                if dx.abs() <= r && dy.abs() <= r && (mask[[yu, xu]] == 0.0 || g > owner[[yu, xu]]) {
+                let g = (-((dx * dx + dy * dy) as f32) / (2.0 * cfg.sigma * cfg.sigma)).exp();
+                // A free pixel, or a strictly higher Gaussian: so on equal values the earlier
+                // segment keeps the pixel. (root > 0 only where the mask is set.)
+                if mask[[yu, xu]] == 0.0 || g > root[[yu, xu]] {
                     let (px, py) = (x as f32, y as f32);
                     disp[[0, yu, xu]] = s.start.x - px;
                     disp[[1, yu, xu]] = s.start.y - py;
                     disp[[2, yu, xu]] = s.end.x - px;
                     disp[[3, yu, xu]] = s.end.y - py;
                     mask[[yu, xu]] = 1.0;
-                    owner[[yu, xu]] = g;
+                    root[[yu, xu]] = g;
                 }
             }
         }
@@ -256,32 +225,6 @@ mod tests {
         assert!(encode(&[], [16.0, 16.0], &EncodeConfig { window: 4, ..cfg.clone() }).is_err());
         // A midpoint outside the map is dropped, not wrapped.
         assert!(encode(&[[20.0, 20.0, 30.0, 30.0]], [16.0, 16.0], &cfg).unwrap().segments.is_empty());
-    }
-
-    #[test]
-    fn stretched_roots_follow_the_segment_and_keep_their_peak() {
-        let cfg = EncodeConfig { map_size: [32, 48], root_stretch: 0.1, ..EncodeConfig::default() };
-        // 40 long: sigma 4 along it, truncated at 12; a 4-long one keeps the round Gaussian.
-        let lines = [[4.0, 20.0, 44.0, 20.0], [10.0, 5.0, 14.0, 5.0]];
-        let t = encode(&lines, [48.0, 32.0], &cfg).unwrap();
-        let plain = encode(&lines, [48.0, 32.0], &EncodeConfig { root_stretch: 0.0, ..cfg.clone() }).unwrap();
-        for dx in -14isize..=14 {
-            let x = (24 + dx) as usize;
-            let want = if dx.abs() <= 12 { (-((dx * dx) as f32) / 32.0).exp() } else { 0.0 };
-            assert!((t.root[[20, x]] - want).abs() < 1e-6, "dx {dx}: {} vs {want}", t.root[[20, x]]);
-            let across = if dx.abs() <= 12 { want * (-2.0f32).exp() } else { 0.0 };
-            assert!((t.root[[22, x]] - across).abs() < 1e-6);
-            assert_eq!(t.root[[23, x]], 0.0);
-        }
-        // The short segment, the displacements, their mask and the line map are the paper's.
-        assert_eq!(t.root.slice(ndarray::s![..12, ..]), plain.root.slice(ndarray::s![..12, ..]));
-        assert_eq!((t.disp.clone(), t.disp_mask.clone(), t.line.clone()), (plain.disp, plain.disp_mask, plain.line));
-        // The peak stays at the midpoint: decoding gives both segments back.
-        let maps = Maps::new(t.root.view(), t.disp.view(), Some(t.line.view())).unwrap();
-        let got = decode(&maps, &DecodeConfig { threshold: 0.5, ..DecodeConfig::tplsd() }).unwrap();
-        // (equal scores: row-major order, the upper segment first)
-        assert_eq!(got.iter().map(|s| s.to_array()).collect::<Vec<_>>(), vec![lines[1], lines[0]]);
-        assert!(encode(&lines, [48.0, 32.0], &EncodeConfig { root_stretch: -0.1, ..cfg }).is_err());
     }
 
     #[test]

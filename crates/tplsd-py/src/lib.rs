@@ -453,11 +453,10 @@ fn match_pixels(
 }
 
 /// encode(lines (N, 4) float32 in image pixels, image_size (w, h), map_size (h, w), sigma, window,
-/// root_stretch, along_radius, along_weight) -> (root, disp, disp_mask, line, segments (K, 4)): TP-LSD training
+/// along_radius, along_weight) -> (root, disp, disp_mask, line, segments (K, 4)): TP-LSD training
 /// targets.
 #[pyfunction]
-#[pyo3(signature = (lines, image_size, map_size, sigma=1.0, window=5, root_stretch=0.0, along_radius=0.0,
-    along_weight=1.0))]
+#[pyo3(signature = (lines, image_size, map_size, sigma=1.0, window=5, along_radius=0.0, along_weight=1.0))]
 #[allow(clippy::too_many_arguments)]
 #[allow(clippy::type_complexity)]
 fn encode<'py>(
@@ -467,7 +466,6 @@ fn encode<'py>(
     map_size: (usize, usize),
     sigma: f32,
     window: usize,
-    root_stretch: f32,
     along_radius: f32,
     along_weight: f32,
 ) -> PyResult<(
@@ -486,7 +484,6 @@ fn encode<'py>(
         map_size: [map_size.0, map_size.1],
         sigma,
         window,
-        root_stretch,
         along_radius,
         along_weight,
     };

@@ -59,9 +59,8 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
     "optim": {"lr": 1e-3, "weight_decay": 0.0, "epochs": 400, "milestones": [150, 250, 350], "gamma": 0.1,
               "batch_size": 8, "grad_clip": 0.0},
     "loss": {"root": 50.0, "disp": 1.0, "line": 20.0},
-    # tplsd.encode's settings; root_stretch > 0 stretches the root Gaussians along long segments,
-    # along_radius > 0 adds displacement targets near every segment
-    "targets": {"sigma": 1.0, "window": 5, "root_stretch": 0.0, "along_radius": 0.0, "along_weight": 1.0},
+    # tplsd.encode's settings; along_radius > 0 adds displacement targets near every segment
+    "targets": {"sigma": 1.0, "window": 5, "along_radius": 0.0, "along_weight": 1.0},
     "run": {"seed": 0, "workers": 2, "threads": 0, "amp": True, "log_every": 20, "checkpoint_every": 200,
             "val_every": 10, "device": "auto", "max_steps": 0},  # max_steps: stop (resumably) after N steps
     # validation decoding; dedupe > 0 (map pixels) for models trained with targets.along_radius > 0
