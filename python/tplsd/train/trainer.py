@@ -107,11 +107,7 @@ def load_config(config: Optional[str] = None, overrides: Sequence[str] = ()) -> 
 def with_defaults(saved: Dict[str, Any]) -> Dict[str, Any]:
     """A checkpoint's config with the defaults of the settings added since it was written."""
     cfg = copy.deepcopy(DEFAULTS)
-    for section, values in saved.items():
-        if isinstance(cfg.get(section), dict) and isinstance(values, dict):
-            cfg[section].update(values)
-        else:
-            cfg[section] = values
+    _merge(cfg, saved, "checkpoint config")
     return cfg
 
 
