@@ -482,8 +482,8 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
             continue;
         }
         let (x, y) = (col as f32, row as f32);
+        let m = Segment::new(x + d[0], y + d[1], x + d[2], y + d[3], key_score(key)); // map pixels
         if cfg.dedupe > 0.0 {
-            let m = Segment::new(x + d[0], y + d[1], x + d[2], y + d[3], key_score(key));
             let covered =
                 |k: &Segment| k.distance_to_point(m.start) <= cfg.dedupe && k.distance_to_point(m.end) <= cfg.dedupe;
             if kept.iter().any(covered) {
@@ -491,13 +491,8 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
             }
             kept.push(m);
         }
-        let mut s = Segment::new(
-            (x + d[0]) * cfg.scale[0],
-            (y + d[1]) * cfg.scale[1],
-            (x + d[2]) * cfg.scale[0],
-            (y + d[3]) * cfg.scale[1],
-            key_score(key),
-        );
+        let [sx, sy] = cfg.scale;
+        let mut s = Segment::new(m.start.x * sx, m.start.y * sy, m.end.x * sx, m.end.y * sy, m.score);
         let inside = |v: glam::Vec2| v.x >= 0.0 && v.y >= 0.0 && v.x <= bw && v.y <= bh;
         if cfg.clip && !(inside(s.start) && inside(s.end)) {
             // The root point lies inside the image, so some part of the segment always does.
