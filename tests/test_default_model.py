@@ -56,3 +56,21 @@ def test_default_model_on_real_images_stays_at_its_measured_level(shared):
         preds.append({"filename": g["filename"], "lines": r.lines, "scores": r.scores})
     rep = M.evaluate(preds, gt, fh_thresholds=[round(0.02 * i, 2) for i in range(1, 50)])
     assert rep["sAP10"] > 7.5 and rep["LAP"] > 9.0 and rep["FH"] > 0.59, {k: rep[k] for k in ("sAP10", "LAP", "FH")}
+
+
+def test_cli_detect_refuses_inputs_whose_outputs_would_collide(tmp_path, capsys):
+    """Two inputs with one overlay name or one JSON filename would lose a result: refused up front."""
+    for d in ("a", "b"):
+        (tmp_path / d).mkdir()
+        (tmp_path / d / "room.png").write_bytes((EXAMPLES / "room.png").read_bytes())
+    a, b, out = tmp_path / "a" / "room.png", tmp_path / "b" / "room.png", tmp_path / "out"
+    assert main(["detect", str(a), str(b), "--draw", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert str(a) in err and str(b) in err and "'room.png'" in err and not out.exists()
+    assert main(["detect", str(a), str(a), "--json", str(tmp_path / "p.json")]) == 2
+    assert "given twice" in capsys.readouterr().err and not (tmp_path / "p.json").exists()
+    (tmp_path / "a" / "room.jpg").write_bytes(b"")  # same stem, other name: only the overlays clash
+    assert main(["detect", str(a), str(tmp_path / "a" / "room.jpg"), "--draw", str(out)]) == 2
+    assert "overlay" in capsys.readouterr().err
+    assert main(["detect", str(a), str(b)]) == 0  # printing only: nothing to overwrite
+    assert capsys.readouterr().out.count("segments") == 2

@@ -24,6 +24,26 @@ def _expand(inputs: Sequence[str]) -> List[Path]:
     return out
 
 
+def _name_clash(images: Sequence[Path], args: argparse.Namespace) -> Optional[str]:
+    """Why two inputs would overwrite each other's overlay (``<stem>.png``) or share a JSON
+    ``filename`` (the file name, which ``tplsd eval`` matches on); None when they would not."""
+    keys = []
+    if args.draw:
+        keys.append((lambda p: p.stem + ".png", f"overlay in {args.draw}"))
+    if args.json:
+        keys.append((lambda p: p.name, f"filename in {args.json}"))
+    for key, what in keys:
+        seen = {}
+        for p in images:
+            k = key(p)
+            if k in seen:
+                if seen[k] == p:
+                    return f"{p} is given twice"
+                return f"{seen[k]} and {p} would both have the {what} {k!r}; run them separately"
+            seen[k] = p
+    return None
+
+
 def _cmd_detect(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -38,6 +58,10 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     images = _expand(args.images)
     if not images:
         print("error: no images found in " + " ".join(args.images), file=sys.stderr)
+        return 2
+    clash = _name_clash(images, args)
+    if clash:
+        print(f"error: {clash}", file=sys.stderr)
         return 2
     try:
         det = Detector(model, args.spec, provider=args.provider, threads=args.threads,
@@ -257,8 +281,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--dedupe", type=float, help="drop segments whose endpoints both lie within D map pixels of a "
                                                 "better one, 0 = off (default: the spec's)")
     d.add_argument("--json", metavar="OUT.json", help="write [{filename, width, height, lines, scores}] "
-                                                       "(the format tplsd eval reads)")
-    d.add_argument("--draw", metavar="OUT_DIR", help="write an overlay PNG per image")
+                                                       "(the format tplsd eval reads; filename: the file's name)")
+    d.add_argument("--draw", metavar="OUT_DIR", help="write an overlay OUT_DIR/<stem>.png per image")
     d.add_argument("--provider", default="cpu", help="cpu (default) or cuda[:N]")
     d.add_argument("--threads", type=int, default=0, help="ONNX Runtime threads (default 0: its choice)")
     d.set_defaults(func=_cmd_detect)
