@@ -248,6 +248,61 @@ def test_init_fine_tunes_from_a_checkpoint(tmp_path):
         train(small(1, "model.name='hg'", f"model.init='{tmp_path / 'a' / 'last.pt'}'"), tmp_path / "e", progress=False)
 
 
+def test_init_from_an_exported_onnx_file(tmp_path):
+    """model.init takes an ONNX file from tplsd export: the loaded network computes what the file
+    does; the batch norms the exporter folded stay frozen while training and after a resume."""
+    import onnxruntime as ort
+
+    from tplsd.train.export import export_onnx, load_onnx_weights
+    from tplsd.train.models import create_model
+
+    torch.manual_seed(0)
+    src = create_model("tiny", input_size=64)
+    for m in src.modules():  # statistics far from the identity, so that folding matters
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.5, 2.0), m.weight.data.uniform_(0.5, 1.5)
+    export_onnx(src, tmp_path / "m.onnx")
+    model = create_model("tiny", input_size=64)
+    folded = load_onnx_weights(model, tmp_path / "m.onnx")
+    assert len(folded) > 20 and all(isinstance(dict(model.named_modules())[n], torch.nn.BatchNorm2d) for n in folded)
+    x = torch.rand(1, 3, 64, 64)
+    r = ort.InferenceSession(str(tmp_path / "m.onnx")).run(None, {"image": x.numpy()})
+    with torch.no_grad():
+        o = model.eval()(x)
+    assert max(float(np.abs(o[k].numpy() - v).max()) for k, v in zip(("root", "disp", "line"), r)) < 1e-4
+    with pytest.raises(ValueError, match="m.onnx does not fit the configured model: .*shapes differ"):
+        load_onnx_weights(create_model("lite", input_size=64), tmp_path / "m.onnx")
+
+    train(small(1, f"model.init='{tmp_path / 'm.onnx'}'", "run.max_steps=1"), tmp_path / "a", progress=False)
+    ck = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
+    assert ck["frozen_bn"] == folded
+    name = folded[0]
+    assert torch.equal(ck["model"][name + ".running_var"], model.state_dict()[name + ".running_var"])  # not updated
+    assert not torch.equal(ck["model"]["encoder.stem.0.0.weight"], model.state_dict()["encoder.stem.0.0.weight"])
+    train(small(1, f"model.init='{tmp_path / 'm.onnx'}'"), tmp_path / "a", resume=tmp_path / "a" / "last.pt", progress=False)
+    ck = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
+    assert ck["frozen_bn"] == folded and ck["step"] == 2
+    assert torch.equal(ck["model"][name + ".running_var"], model.state_dict()[name + ".running_var"])
+    (tmp_path / "bad.onnx").write_bytes(b"not onnx")
+    with pytest.raises(ValueError, match="model.init = '.*bad.onnx': .*bad.onnx: not a readable ONNX file"):
+        train(small(1, f"model.init='{tmp_path / 'bad.onnx'}'"), tmp_path / "b", progress=False)
+
+
+def test_the_packaged_model_loads_for_fine_tuning():
+    """The default model's ONNX file rebuilds the tiny network exactly (its maps as the detector's)."""
+    from tplsd.train.export import load_onnx_weights
+    from tplsd.train.models import create_model
+
+    det = tplsd.Detector(tplsd.default_model_path())
+    model = create_model("tiny", input_size=320)
+    load_onnx_weights(model, tplsd.default_model_path())
+    img = (np.random.default_rng(1).random((240, 300, 3)) * 255).astype(np.uint8)
+    with torch.no_grad():
+        o = model.eval()(torch.from_numpy(det.preprocess(img)))
+    r = det.run(img)
+    assert max(float(np.abs(o[k].numpy() - r[k]).max() / (np.abs(r[k]).max() + 1e-9)) for k in r) < 1e-4
+
+
 def test_cli_train_and_export(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["train", "--config", "default", "--out", str(out), "--val", "synth"]

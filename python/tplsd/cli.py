@@ -307,8 +307,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("train", help="train a TP-LSD model (needs tplsd[train])",
                        description="Train a TP-LSD network. CONFIG is a TOML file or a bundled config "
-                                   f"({', '.join(list_configs())}). To fine-tune a checkpoint "
-                                   "rather than resume it: --set model.init='CKPT'. Multi-GPU or multi-node: run under "
+                                   f"({', '.join(list_configs())}). To fine-tune a checkpoint or an exported ONNX file "
+                                   "rather than resume it: --set model.init='PATH'. Multi-GPU or multi-node: run under "
                                    "torchrun, e.g. torchrun --nproc_per_node 4 -m tplsd train --config lite ...")
     t.add_argument("--config", required=True, help="TOML config file or bundled config name")
     t.add_argument("--data", help="training annotations (Wireframe/HAWP JSON, tplsd synth JSON, YorkUrban "

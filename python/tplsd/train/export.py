@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import json
 import os
+import types
 import warnings
-from typing import Optional
+from typing import List, Optional
 
+import numpy as np
 import torch
 
 from .. import _core
@@ -58,3 +60,77 @@ def export_onnx(model, path: os.PathLike, *, family: Optional[str] = None, decod
     m.metadata_props.add(key="tplsd_spec", value=json.dumps(spec))
     onnx.save(m, os.fspath(path))
     return spec
+
+
+def load_onnx_weights(model, path: os.PathLike) -> List[str]:
+    """Load the weights of an ONNX file written by :func:`export_onnx` (the packaged default model,
+    say) into ``model``, which must be the same network; ``ValueError`` naming the file and the
+    weights when it is not. The exporter folds each convolution's batch norm into the convolution;
+    such a batch norm comes back as the identity plus the folded bias, so the model computes what
+    the file does in eval mode. Returns the names of those batch norms: their statistics are not
+    the network's own, and fine-tuning should keep them frozen (:func:`tplsd.train.trainer.train` does)."""
+    import onnx
+    from onnx import numpy_helper
+
+    path = os.fspath(path)
+    try:
+        graph = onnx.load(path).graph
+    except Exception as e:  # protobuf decode errors, truncated files
+        raise ValueError(f"{path}: not a readable ONNX file ({type(e).__name__}: {str(e)[:200]})") from None
+    weights = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    # The exporter names most weights after the parameters ("model.<param>"), but it shares one
+    # initializer among equal tensors and leaves zero biases out: find those through the nodes.
+    named = {}
+    for node in graph.node:
+        ins = list(node.input)
+        if node.op_type in ("Conv", "ConvTranspose", "DeformConv") and len(ins) > 1 and ins[1].endswith(".weight"):
+            b = 3 if node.op_type == "DeformConv" else 2  # DeformConv: X, W, offset, B, mask
+            if len(ins) > b and ins[b] in weights:
+                named[ins[1][: -len("weight")] + "bias"] = weights[ins[b]]
+            elif len(ins) <= b and node.op_type != "ConvTranspose" and ins[1] in weights:  # a zero bias is left out
+                named[ins[1][: -len("weight")] + "bias"] = np.zeros(weights[ins[1]].shape[0], weights[ins[1]].dtype)
+        elif node.op_type == "BatchNormalization" and len(ins) == 5:
+            prefix = next((x.rsplit(".", 1)[0] for x in ins[1:] if x.startswith("model.")), None)
+            if prefix:
+                for field, x in zip(("weight", "bias", "running_mean", "running_var"), ins[1:]):
+                    if x in weights:
+                        named[f"{prefix}.{field}"] = weights[x]
+    named.update((k, v) for k, v in weights.items() if k.startswith("model."))
+    own = model.state_dict()
+    new, folded = {}, []
+    mods = list(model.named_modules())
+    for (conv_name, conv), (bn_name, bn) in zip(mods, mods[1:]):
+        bias = named.get(f"model.{conv_name}.bias")
+        if isinstance(conv, torch.nn.Conv2d) and conv.bias is None and isinstance(bn, torch.nn.BatchNorm2d) \
+                and bias is not None:
+            new[f"{bn_name}.weight"] = torch.ones_like(bn.weight)
+            new[f"{bn_name}.bias"] = torch.from_numpy(bias.copy())
+            new[f"{bn_name}.running_mean"] = torch.zeros_like(bn.running_mean)
+            new[f"{bn_name}.running_var"] = torch.full_like(bn.running_var, 1.0 - bn.eps)  # sqrt(var + eps) = 1
+            new[f"{bn_name}.num_batches_tracked"] = own[f"{bn_name}.num_batches_tracked"]
+            folded.append(bn_name)
+    for key, value in own.items():
+        w = named.get(f"model.{key}")
+        if w is not None and key not in new:
+            new[key] = torch.from_numpy(w.copy())
+        elif key.endswith("num_batches_tracked") and key not in new:
+            new[key] = value
+    missing = [k for k in own if k not in new]
+    wrong = [f"{k} {tuple(new[k].shape)} (model: {tuple(v.shape)})" for k, v in own.items() if k in new and new[k].shape != v.shape]
+    if missing or wrong:
+        raise ValueError(f"{path} does not fit the configured model: "
+                         + "; ".join(filter(None, [missing and f"no weights for {', '.join(missing[:8])}"
+                                                   + (f" and {len(missing) - 8} more" if len(missing) > 8 else ""),
+                                                   wrong and "shapes differ: " + ", ".join(wrong[:8])])))
+    model.load_state_dict(new)
+    return folded
+
+
+def freeze_batchnorms(model, names: List[str]) -> None:
+    """Keep the batch norms ``names`` of ``model`` in eval mode (frozen statistics) whatever
+    ``model.train()`` is called with; their affine parameters still train."""
+    modules = dict(model.named_modules())
+    for name in names:
+        m = modules[name]
+        m.train = types.MethodType(lambda self, mode=True: torch.nn.Module.train(self, False), m)
+        m.train(False)

@@ -24,7 +24,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -32,6 +32,7 @@ import torch
 from .. import metrics as M
 from ..decoding import decode_batch
 from .data import Augment, EpochSampler, LineDataset, SynthDataset, collate
+from .export import freeze_batchnorms
 from .losses import tplsd_loss
 from .models import create_model
 
@@ -149,17 +150,28 @@ def build_model(cfg: Dict[str, Any]):
     return create_model(cfg["model"]["name"], input_size=int(cfg["model"]["input_size"]), **cfg["model"]["options"])
 
 
-def init_weights(model: torch.nn.Module, path: os.PathLike) -> None:
-    """Load the weights of checkpoint ``path`` (from :func:`train`) into ``model`` to fine-tune it:
-    a fresh optimiser, schedule and epoch count, unlike ``--resume``."""
+def init_weights(model: torch.nn.Module, path: os.PathLike) -> List[str]:
+    """Load the weights of checkpoint ``path`` (from :func:`train`), or of an ONNX file from
+    ``tplsd export`` such as the packaged default model, into ``model`` to fine-tune it: a fresh
+    optimiser, schedule and epoch count, unlike ``--resume``. Returns the batch norms to keep
+    frozen: for an ONNX file those the exporter folded into convolutions
+    (:func:`tplsd.train.export.load_onnx_weights`), for a checkpoint none."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"model.init = {str(path)!r}: no such checkpoint")
+        raise FileNotFoundError(f"model.init = {str(path)!r}: no such checkpoint or ONNX file")
+    if path.suffix.lower() == ".onnx":
+        from .export import load_onnx_weights
+
+        try:
+            return load_onnx_weights(model, path)
+        except ValueError as e:
+            raise ValueError(f"model.init = {str(path)!r}: {e}") from None
     ckpt = read_checkpoint(path)
     try:
         model.load_state_dict(ckpt["model"])
     except RuntimeError as e:  # torch lists the missing, unexpected and mis-shaped weights
         raise ValueError(f"model.init = {str(path)!r} does not fit the configured model: {str(e)[:1000]}") from None
+    return []
 
 
 def _dataset(cfg, which: str, seed: int, stride: int):
@@ -313,8 +325,12 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
         scaler.load_state_dict(ckpt["scaler"])
         epoch, pos, step, best = ckpt["epoch"], ckpt["batch"], ckpt["step"], ckpt.get("best", -1.0)
         torch.set_rng_state(ckpt["torch_rng"])
+        frozen = list(ckpt.get("frozen_bn", []))
     elif cfg["model"]["init"]:
-        init_weights(model, cfg["model"]["init"])
+        frozen = init_weights(model, cfg["model"]["init"])
+    else:
+        frozen = []
+    freeze_batchnorms(model, frozen)  # folded ones from an ONNX init: their statistics are not real
     net = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local] if cuda else None)
@@ -334,7 +350,7 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
     def state(e, b):
         return {"config": cfg, "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                 "scaler": scaler.state_dict(), "epoch": e, "batch": b, "step": step, "best": best,
-                "torch_rng": torch.get_rng_state()}
+                "torch_rng": torch.get_rng_state(), "frozen_bn": frozen}
 
     epochs = int(cfg["optim"]["epochs"])
     from tqdm.auto import tqdm
