@@ -143,7 +143,7 @@ def test_two_threads_detect_concurrently(mlsd_dir, wireframe):
     """Two detectors in two threads: both run, and Python keeps running meanwhile (GIL released)."""
     dets = [tplsd.Detector(mlsd_dir / "mlsd_tiny_512_maps.onnx", spec="mlsd", threads=1) for _ in range(2)]
     paths = images(wireframe)[:4]
-    results, done = {}, threading.Event()
+    results = {}
 
     def work(i):
         results[i] = [len(dets[i](p)) for p in paths]

@@ -2,7 +2,6 @@
 readers, bad input and the CLI."""
 
 import json
-import random
 
 import numpy as np
 import pytest

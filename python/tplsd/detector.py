@@ -52,7 +52,7 @@ class Detection:
 
     def draw(self, image: ImageLike = None, width: int = 2, color=(255, 64, 0)):
         """An overlay of the segments on ``image`` (default: the detected image) as a PIL image."""
-        from PIL import Image, ImageDraw
+        from PIL import ImageDraw
 
         src = image if image is not None else self.image
         if src is None and self.filename is not None:
