@@ -1,6 +1,7 @@
 """Training data, augmentation, configs, the training loop (checkpoints, exact resume, two gloo
 processes) and ``tplsd export``."""
 
+import copy
 import json
 import os
 import subprocess
@@ -253,7 +254,7 @@ def test_init_from_an_exported_onnx_file(tmp_path):
     does; the batch norms the exporter folded stay frozen while training and after a resume."""
     import onnxruntime as ort
 
-    from tplsd.train.export import export_onnx, load_onnx_weights
+    from tplsd.train.export import export_onnx, freeze_batchnorms, load_onnx_weights
     from tplsd.train.models import create_model
 
     torch.manual_seed(0)
@@ -272,6 +273,10 @@ def test_init_from_an_exported_onnx_file(tmp_path):
     assert max(float(np.abs(o[k].numpy() - v).max()) for k, v in zip(("root", "disp", "line"), r)) < 1e-4
     with pytest.raises(ValueError, match="m.onnx does not fit the configured model: .*shapes differ"):
         load_onnx_weights(create_model("lite", input_size=64), tmp_path / "m.onnx")
+    freeze_batchnorms(model, folded)
+    for m in (model.train(), copy.deepcopy(model).train()):  # a copy keeps them frozen, itself
+        modules = dict(m.named_modules())
+        assert all(not modules[n].training for n in folded) and modules["encoder.stem.0.0"].training
 
     train(small(1, f"model.init='{tmp_path / 'm.onnx'}'", "run.max_steps=1"), tmp_path / "a", progress=False)
     ck = torch.load(tmp_path / "a" / "last.pt", weights_only=False)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import types
 import warnings
 from typing import List, Optional
 
@@ -126,11 +125,18 @@ def load_onnx_weights(model, path: os.PathLike) -> List[str]:
     return folded
 
 
+class _FrozenBatchNorm2d(torch.nn.BatchNorm2d):
+    """A batch norm that stays in eval mode (frozen statistics); its affine parameters train."""
+
+    def train(self, mode: bool = True):
+        return super().train(False)
+
+
 def freeze_batchnorms(model, names: List[str]) -> None:
     """Keep the batch norms ``names`` of ``model`` in eval mode (frozen statistics) whatever
-    ``model.train()`` is called with; their affine parameters still train."""
+    ``model.train()`` is called with; their affine parameters still train. The modules change class,
+    not state, so state dicts, copies and pickles of the model work as before."""
     modules = dict(model.named_modules())
     for name in names:
-        m = modules[name]
-        m.train = types.MethodType(lambda self, mode=True: torch.nn.Module.train(self, False), m)
-        m.train(False)
+        modules[name].__class__ = _FrozenBatchNorm2d
+        modules[name].train(False)
