@@ -106,7 +106,6 @@ def load_onnx_weights(model, path: os.PathLike) -> List[str]:
             new[f"{bn_name}.bias"] = torch.from_numpy(bias.copy())
             new[f"{bn_name}.running_mean"] = torch.zeros_like(bn.running_mean)
             new[f"{bn_name}.running_var"] = torch.full_like(bn.running_var, 1.0 - bn.eps)  # sqrt(var + eps) = 1
-            new[f"{bn_name}.num_batches_tracked"] = own[f"{bn_name}.num_batches_tracked"]
             folded.append(bn_name)
     for key, value in own.items():
         w = named.get(f"model.{key}")

@@ -32,7 +32,7 @@ import torch
 from .. import metrics as M
 from ..decoding import decode_batch
 from .data import Augment, EpochSampler, LineDataset, SynthDataset, collate
-from .export import freeze_batchnorms
+from .export import freeze_batchnorms, load_onnx_weights
 from .losses import tplsd_loss
 from .models import create_model
 
@@ -160,8 +160,6 @@ def init_weights(model: torch.nn.Module, path: os.PathLike) -> List[str]:
     if not path.exists():
         raise FileNotFoundError(f"model.init = {str(path)!r}: no such checkpoint or ONNX file")
     if path.suffix.lower() == ".onnx":
-        from .export import load_onnx_weights
-
         try:
             return load_onnx_weights(model, path)
         except ValueError as e:
