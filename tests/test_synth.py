@@ -52,8 +52,9 @@ def test_only_visible_parts_count_and_occlusions_end_exactly():
     want = [
         # the back square: its visible edges, cut where the front square covers them
         [20, 20, 60, 20], [60, 20, 60, 30], [20, 50, 40, 50], [20, 20, 20, 50],
-        # the front square, split at the T-junctions where the back square's edges end on it
-        [40, 30, 60, 30], [60, 30, 80, 30], [80, 30, 80, 70], [40, 70, 80, 70], [40, 30, 40, 50], [40, 50, 40, 70],
+        # the front square, whole: not split at the T-junctions where the back square's edges end
+        # on it (Wireframe's annotators draw a line through them)
+        [40, 30, 80, 30], [80, 30, 80, 70], [40, 70, 80, 70], [40, 30, 40, 70],
     ]
     assert close(gt_of(cv), want), as_set(gt_of(cv))
 
@@ -70,7 +71,8 @@ def test_shared_edges_count_once_and_image_border_clips():
     cv = canvas()
     cv.face([(-20, 10), (50, 10), (50, 60), (-20, 60)], flat((0.9, 0.9, 0.1)))
     cv.face([(50, 10), (90, 10), (90, 60), (50, 60)], flat((0.1, 0.1, 0.9)))  # shares x = 50
-    want = [[0, 10, 50, 10], [50, 10, 90, 10], [0, 60, 50, 60], [50, 60, 90, 60], [50, 10, 50, 60], [90, 10, 90, 60]]
+    # the top and bottom edges change surface at x = 50 but are one line each
+    want = [[0, 10, 90, 10], [0, 60, 90, 60], [50, 10, 50, 60], [90, 10, 90, 60]]
     assert close(gt_of(cv), want), as_set(gt_of(cv))
 
 

@@ -11,8 +11,11 @@ the resolution records which surface shows at each point. A polygon edge is grou
 surfaces just either side of it differ, one of them is the edge's own surface, neither is a
 distractor, and their colours differ enough to see (``min_contrast``). So only the visible parts of
 edges count. Visible runs end exactly where the edge meets another edge (occlusion T-junctions),
-edges shared by two surfaces count once, and segments are split at the junctions where another
-segment ends on them, as in the Wireframe annotations.
+and edges shared by two surfaces count once. Collinear pieces that meet end to end are joined,
+and a segment is not split where another segment ends on it. That is how the Wireframe
+annotations draw lines: in the labels of its 462 test images, a segment's end lies on another
+segment's interior 12,495 times, and only 101 times do two collinear pieces meet at a third
+segment's end.
 
 Coordinates follow tplsd's convention: pixel ``(c, r)`` is centred on ``(c, r)``.
 
@@ -690,7 +693,6 @@ def _ground_truth(cv: _Canvas, ids, means, min_contrast, min_length):
     if not segs:
         return np.zeros((0, 4))
     lines = _merge_duplicates(np.array(segs, np.float64))
-    lines = _split_at_junctions(lines, min_length)
     # Joining can overshoot the border by float rounding; clip back.
     lines[:, [0, 2]] = lines[:, [0, 2]].clip(0, cv.w - 1)
     lines[:, [1, 3]] = lines[:, [1, 3]].clip(0, cv.h - 1)
@@ -780,15 +782,16 @@ def clip_lines(lines: np.ndarray, w: int, h: int, min_length: float = 0.0, *, re
     return (out[idx], idx) if return_index else out[idx].astype(np.float32)
 
 
-def _merge_duplicates(lines, angle_tol=math.radians(2.0), dist_tol=1.0):
-    """Edges shared by two surfaces were found twice: join collinear, overlapping segments
-    (longest first, until nothing changes)."""
+def _merge_duplicates(lines, angle_tol=math.radians(2.0), dist_tol=1.0, gap=1.0):
+    """Join collinear segments that overlap or meet end to end (within ``gap``), longest first,
+    until nothing changes: edges shared by two surfaces were found twice, and an edge whose
+    neighbouring surface changes along it was found in pieces."""
     while True:
         order = np.argsort(-np.hypot(lines[:, 2] - lines[:, 0], lines[:, 3] - lines[:, 1]))
         out = np.zeros((0, 4))
         changed = False
         for l in lines[order]:
-            k = _joinable(out, l, angle_tol, dist_tol)
+            k = _joinable(out, l, angle_tol, dist_tol, gap)
             if k is None:
                 out = np.concatenate([out, l[None]])
                 continue
@@ -803,8 +806,9 @@ def _merge_duplicates(lines, angle_tol=math.radians(2.0), dist_tol=1.0):
             return lines
 
 
-def _joinable(ms, l, angle_tol, dist_tol):
-    """Index of the first segment in ``ms`` that ``l`` lies along and overlaps, else None."""
+def _joinable(ms, l, angle_tol, dist_tol, gap):
+    """Index of the first segment in ``ms`` that ``l`` lies along and overlaps or continues
+    (a gap of at most ``gap``), else None."""
     if len(ms) == 0:
         return None
     dm = ms[:, 2:] - ms[:, :2]
@@ -817,30 +821,9 @@ def _joinable(ms, l, angle_tol, dist_tol):
     nb = np.abs(rb[:, 0] * -um[:, 1] + rb[:, 1] * um[:, 0])
     sa, sb = (ra * um).sum(1), (rb * um).sum(1)
     s0, s1 = np.minimum(sa, sb), np.maximum(sa, sb)
-    ok = (cross <= math.sin(angle_tol)) & (np.maximum(na, nb) <= dist_tol) & (s1 >= 1.0) & (s0 <= lm - 1.0)
+    ok = (cross <= math.sin(angle_tol)) & (np.maximum(na, nb) <= dist_tol) & (s1 >= -gap) & (s0 <= lm + gap)
     hit = np.flatnonzero(ok)
     return int(hit[0]) if len(hit) else None
-
-
-def _split_at_junctions(lines, min_length, tol=1.0):
-    """Split a segment where another segment's endpoint lies on its interior (a T-junction)."""
-    ends = np.r_[lines[:, :2], lines[:, 2:]]
-    out = []
-    for l in lines:
-        p, d = l[:2], l[2:] - l[:2]
-        length = np.hypot(*d)
-        u = d / length
-        rel = ends - p
-        s = rel @ u
-        off = np.abs(rel @ np.array([-u[1], u[0]]))
-        cut = np.sort(s[(off <= tol) & (s > min_length) & (s < length - min_length)])
-        pts = np.r_[0.0, cut, length]
-        keep = np.r_[True, np.diff(pts[:-1]) > 1.0] if len(pts) > 2 else np.ones(len(pts) - 1, bool)
-        pts = np.r_[pts[:-1][keep], length]
-        for a, b in zip(pts[:-1], pts[1:]):
-            if b - a >= min_length:
-                out.append(np.r_[p + a * u, p + b * u])
-    return np.array(out).reshape(-1, 4)
 
 
 # ---------------------------------------------------------------------------------------------
