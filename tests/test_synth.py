@@ -16,9 +16,9 @@ def flat(rgb):
     return S._Paint(np.array(rgb, float), np.zeros(2), 0.0, 0.0, 0.0)
 
 
-def gt_of(cv, background=(0.5, 0.5, 0.5)):
+def gt_of(cv, background=(0.5, 0.5, 0.5), split_t_junctions=False):
     _, ids, means = S._compose(cv, flat(background))
-    return S._ground_truth(cv, ids, means, 0.06, 5.0)
+    return S._ground_truth(cv, ids, means, 0.06, 5.0, split_t_junctions)
 
 
 def canvas(w=100, h=80):
@@ -57,6 +57,25 @@ def test_only_visible_parts_count_and_occlusions_end_exactly():
         [40, 30, 80, 30], [80, 30, 80, 70], [40, 70, 80, 70], [40, 30, 40, 70],
     ]
     assert close(gt_of(cv), want), as_set(gt_of(cv))
+
+
+def test_the_first_convention_splits_at_t_junctions():
+    """``split_t_junctions`` (stages 1-4 of the default model trained on it) splits a segment where
+    another ends on it, and keeps collinear pieces from different surfaces apart."""
+    cv = canvas()
+    cv.face([(20, 20), (60, 20), (60, 50), (20, 50)], flat((0.9, 0.1, 0.1)))
+    cv.face([(40, 30), (80, 30), (80, 70), (40, 70)], flat((0.1, 0.1, 0.9)))
+    want = [[20, 20, 60, 20], [60, 20, 60, 30], [20, 50, 40, 50], [20, 20, 20, 50],
+            [40, 30, 60, 30], [60, 30, 80, 30], [80, 30, 80, 70], [40, 70, 80, 70], [40, 30, 40, 50], [40, 50, 40, 70]]
+    assert close(gt_of(cv, split_t_junctions=True), want)
+    cv = canvas()
+    cv.face([(-20, 10), (50, 10), (50, 60), (-20, 60)], flat((0.9, 0.9, 0.1)))
+    cv.face([(50, 10), (90, 10), (90, 60), (50, 60)], flat((0.1, 0.1, 0.9)))
+    want = [[0, 10, 50, 10], [50, 10, 90, 10], [0, 60, 50, 60], [50, 60, 90, 60], [50, 10, 50, 60], [90, 10, 90, 60]]
+    assert close(gt_of(cv, split_t_junctions=True), want)
+    # on whole scenes: the same image, and more, shorter segments
+    a, b = S.render(5, 160), S.render(5, 160, split_t_junctions=True)
+    assert (a.image == b.image).all() and len(b.lines) > len(a.lines)
 
 
 def test_hidden_and_invisible_edges_are_not_ground_truth():
@@ -155,5 +174,9 @@ def test_cli_synth_writes_a_wireframe_dataset(tmp_path, capsys):
         assert np.array_equal(im, s.image)  # PNG is lossless: the same scene
         np.testing.assert_allclose(np.asarray(r["lines"], float).reshape(-1, 4), s.lines, atol=1e-3)
         assert e["kind"] == s.kind and (r["width"], r["height"]) == (64, 64)
+    assert main(["synth", "--out", str(tmp_path / "f"), "--count", "1", "--size", "96", "--seed", "5",
+                 "--split-t-junctions"]) == 0
+    first = load_ground_truth(tmp_path / "f" / "train.json")[0]["lines"]
+    np.testing.assert_allclose(np.asarray(first, float).reshape(-1, 4), S.render(5, 96, split_t_junctions=True).lines, atol=1e-3)
     assert main(["synth", "--out", str(tmp_path / "e"), "--count", "1", "--kind", "castle"]) == 2
     assert "unknown kind" in capsys.readouterr().err

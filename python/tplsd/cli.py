@@ -255,7 +255,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     if args.count < 1 or args.size < 16:
         print("tplsd synth: --count must be at least 1 and --size at least 16", file=sys.stderr)
         return 2
-    path = write_dataset(args.out, args.count, args.size, seed=args.seed, split=args.split, kinds=kinds)
+    path = write_dataset(args.out, args.count, args.size, seed=args.seed, split=args.split, kinds=kinds,
+                         split_t_junctions=args.split_t_junctions)
     print(f"wrote {args.count} images to {Path(args.out) / 'images'} and their lines to {path}", file=sys.stderr)
     return 0
 
@@ -350,6 +351,9 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--seed", type=int, default=0, help="first scene number; scene k is always the same (default 0)")
     y.add_argument("--split", default="train", help="name of the JSON file (default train)")
     y.add_argument("--kind", help="comma list of room, corridor, facade, shapes (default: a mix)")
+    y.add_argument("--split-t-junctions", action="store_true",
+                   help="the first ground truth (stages 1-4 of the default model): split segments where "
+                        "another segment ends on them (default: whole through T-junctions, as in Wireframe)")
     y.set_defaults(func=_cmd_synth)
     return p
 

@@ -101,10 +101,12 @@ class _Canvas:
 
 
 def render(seed: int, size=320, kind: Optional[str] = None, *, min_contrast: float = 0.06,
-           min_length: float = 5.0) -> Scene:
+           min_length: float = 5.0, split_t_junctions: bool = False) -> Scene:
     """Render scene number ``seed`` at ``size`` (an int or ``(width, height)``); ``kind`` is one of
     :data:`KINDS` (default: drawn from :data:`KIND_WEIGHTS`). The same arguments always give the
-    same scene."""
+    same scene. ``split_t_junctions`` gives the generator's first ground truth, on which stages 1
+    to 4 of the default model trained: segments split where another segment ends on them, and
+    collinear pieces joined only where they overlap."""
     w, h = (size, size) if np.isscalar(size) else (int(size[0]), int(size[1]))
     if w < 16 or h < 16:
         raise ValueError(f"synthetic scenes need at least 16x16 pixels, got {w}x{h}")
@@ -123,7 +125,7 @@ def render(seed: int, size=320, kind: Optional[str] = None, *, min_contrast: flo
         _shapes(cv)
     _distractors(cv)
     image, ids, means = _compose(cv, background)
-    lines = _ground_truth(cv, ids, means, min_contrast, min_length)
+    lines = _ground_truth(cv, ids, means, min_contrast, min_length, split_t_junctions)
     image = _camera(rng, image)
     return Scene(image, lines.astype(np.float32), kind, int(seed))
 
@@ -653,7 +655,7 @@ def _camera(rng, img):
 # Ground truth
 
 
-def _ground_truth(cv: _Canvas, ids, means, min_contrast, min_length):
+def _ground_truth(cv: _Canvas, ids, means, min_contrast, min_length, split_t_junctions=False):
     edges, owners, is_stroke = [], [], []
     for i, (poly, real) in enumerate(zip(cv.polys, cv.real)):
         if poly is None:
@@ -692,7 +694,10 @@ def _ground_truth(cv: _Canvas, ids, means, min_contrast, min_length):
                 segs.append(np.concatenate([p0 + t0 * u, p0 + t1 * u]))
     if not segs:
         return np.zeros((0, 4))
-    lines = _merge_duplicates(np.array(segs, np.float64))
+    if split_t_junctions:
+        lines = _split_at_junctions(_merge_duplicates(np.array(segs, np.float64), gap=-1.0), min_length)
+    else:
+        lines = _merge_duplicates(np.array(segs, np.float64))
     # Joining can overshoot the border by float rounding; clip back.
     lines[:, [0, 2]] = lines[:, [0, 2]].clip(0, cv.w - 1)
     lines[:, [1, 3]] = lines[:, [1, 3]].clip(0, cv.h - 1)
@@ -785,7 +790,8 @@ def clip_lines(lines: np.ndarray, w: int, h: int, min_length: float = 0.0, *, re
 def _merge_duplicates(lines, angle_tol=math.radians(2.0), dist_tol=1.0, gap=1.0):
     """Join collinear segments that overlap or meet end to end (within ``gap``), longest first,
     until nothing changes: edges shared by two surfaces were found twice, and an edge whose
-    neighbouring surface changes along it was found in pieces."""
+    neighbouring surface changes along it was found in pieces. ``gap=-1`` joins only segments
+    that overlap by more than a pixel (the first convention)."""
     while True:
         order = np.argsort(-np.hypot(lines[:, 2] - lines[:, 0], lines[:, 3] - lines[:, 1]))
         out = np.zeros((0, 4))
@@ -826,15 +832,38 @@ def _joinable(ms, l, angle_tol, dist_tol, gap):
     return int(hit[0]) if len(hit) else None
 
 
+def _split_at_junctions(lines, min_length, tol=1.0):
+    """Split a segment where another segment's endpoint lies on its interior (a T-junction)."""
+    ends = np.r_[lines[:, :2], lines[:, 2:]]
+    out = []
+    for l in lines:
+        p, d = l[:2], l[2:] - l[:2]
+        length = np.hypot(*d)
+        u = d / length
+        rel = ends - p
+        s = rel @ u
+        off = np.abs(rel @ np.array([-u[1], u[0]]))
+        cut = np.sort(s[(off <= tol) & (s > min_length) & (s < length - min_length)])
+        pts = np.r_[0.0, cut, length]
+        keep = np.r_[True, np.diff(pts[:-1]) > 1.0] if len(pts) > 2 else np.ones(len(pts) - 1, bool)
+        pts = np.r_[pts[:-1][keep], length]
+        for a, b in zip(pts[:-1], pts[1:]):
+            if b - a >= min_length:
+                out.append(np.r_[p + a * u, p + b * u])
+    return np.array(out).reshape(-1, 4)
+
+
 # ---------------------------------------------------------------------------------------------
 # Writing a dataset
 
 
 def write_dataset(out: os.PathLike, count: int, size=320, *, seed: int = 0, split: str = "train",
-                  kinds: Optional[Sequence[str]] = None, progress: bool = True) -> Path:
+                  kinds: Optional[Sequence[str]] = None, progress: bool = True,
+                  split_t_junctions: bool = False) -> Path:
     """Render scenes ``seed .. seed + count - 1`` into ``out/images/*.png`` and their segments into
     ``out/{split}.json`` in the Wireframe (L-CNN) layout: a list of ``{"filename", "width",
-    "height", "lines": [[x1, y1, x2, y2], ...]}``. Returns the JSON path."""
+    "height", "lines": [[x1, y1, x2, y2], ...]}``. Returns the JSON path. ``split_t_junctions`` as
+    in :func:`render`."""
     from tqdm.auto import tqdm
 
     if count < 1:
@@ -844,7 +873,7 @@ def write_dataset(out: os.PathLike, count: int, size=320, *, seed: int = 0, spli
     records = []
     for k in tqdm(range(count), desc="synth", unit="img", disable=not progress):
         kind = None if not kinds else kinds[k % len(kinds)]
-        s = render(seed + k, size, kind)
+        s = render(seed + k, size, kind, split_t_junctions=split_t_junctions)
         name = f"synth_{seed + k:07d}.png"
         Image.fromarray(s.image).save(out / "images" / name)
         h, w = s.image.shape[:2]

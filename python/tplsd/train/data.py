@@ -130,11 +130,12 @@ class SynthDataset(torch.utils.data.Dataset):
     """``length`` rendered scenes per epoch; item ``i`` of epoch ``e`` is scene ``seed + e * length + i``
     (call :meth:`set_epoch`), or scene ``seed + i`` in every epoch when ``fixed`` (a held-out set).
     ``render_size`` is the rendered size (default: the input size); ``map_stride`` the model's
-    input-to-output ratio (4 for ``hg``); ``targets`` the encoder settings of :func:`make_sample`."""
+    input-to-output ratio (4 for ``hg``); ``targets`` the encoder settings of :func:`make_sample`;
+    ``split_t_junctions`` as in :func:`tplsd.synth.render`."""
 
     def __init__(self, length: int, input_size: int = 320, *, seed: int = 0, render_size: Optional[int] = None,
                  augment: Optional[Augment] = None, kinds: Optional[Sequence[str]] = None, fixed: bool = False,
-                 map_stride: int = 1, targets: Optional[Dict[str, float]] = None):
+                 map_stride: int = 1, targets: Optional[Dict[str, float]] = None, split_t_junctions: bool = False):
         if length < 1:
             raise ValueError(f"a synthetic dataset needs at least one scene, got length={length}")
         self.length, self.input_size, self.seed = int(length), int(input_size), int(seed)
@@ -142,6 +143,7 @@ class SynthDataset(torch.utils.data.Dataset):
         self.augment, self.kinds, self.fixed = augment, kinds, fixed
         self.map_size = self.input_size // int(map_stride)
         self.targets = dict(targets or {})
+        self.split_t_junctions = bool(split_t_junctions)
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -156,7 +158,7 @@ class SynthDataset(torch.utils.data.Dataset):
     def raw(self, i: int):
         k = self.scene_seed(i)
         kind = None if not self.kinds else self.kinds[k % len(self.kinds)]
-        s = render(k, self.render_size, kind)
+        s = render(k, self.render_size, kind, split_t_junctions=self.split_t_junctions)
         return s.image, s.lines, f"synth_{k:07d}.png"
 
     def __getitem__(self, i: int):

@@ -51,6 +51,7 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
         "train_images": "",  # image folder for the annotations (default: beside them)
         "synth_length": 2000,  # synthetic scenes per epoch (new scenes every epoch)
         "render_size": 0,  # synthetic render size (0: the input size)
+        "synth_split_t_junctions": False,  # the generator's first ground truth (tplsd.synth.render)
         "val": "synth",  # "synth", annotations, or "" for no validation
         "val_images": "",
         "val_length": 100,  # held-out synthetic scenes (seeds from val_seed on)
@@ -176,13 +177,13 @@ def _dataset(cfg, which: str, seed: int, stride: int):
     d, size = cfg["data"], int(cfg["model"]["input_size"])
     source, t = d[which], cfg["targets"]
     aug = Augment(**{**cfg["augment"], "scale": tuple(cfg["augment"]["scale"])}) if which == "train" else None
-    render = int(d["render_size"]) or None
+    render, split = int(d["render_size"]) or None, bool(d["synth_split_t_junctions"])
     if source == "synth":
         if which == "train":
             return SynthDataset(int(d["synth_length"]), size, seed=seed, render_size=render, augment=aug, map_stride=stride,
-                                targets=t)
+                                targets=t, split_t_junctions=split)
         return SynthDataset(int(d["val_length"]), size, seed=int(d["val_seed"]), fixed=True, render_size=render,
-                            map_stride=stride, targets=t)
+                            map_stride=stride, targets=t, split_t_junctions=split)
     return LineDataset(source, d[f"{which}_images"] or None, size, augment=aug, seed=seed, map_stride=stride, targets=t)
 
 
