@@ -39,14 +39,18 @@ bench:
 	$(PYTHON) benches/bench_decode.py
 	$(PYTHON) benches/bench_metrics.py
 
-# Retrain and re-export the shipped default model (MODEL_CARD.md), in four stages: about 5.5 hours
-# on 2 CPU cores. The MALLOC_ settings keep glibc from returning and re-faulting the large buffers
-# of every step (measured here: 2.7 s per step instead of 3.3-3.6).
+# Retrain and re-export the shipped default model (MODEL_CARD.md), in five stages: about 6.5 hours
+# on 2 CPU cores. Stage 5 starts from stage 4 as exported (its batch norms folded and frozen), as
+# the shipped model did. The MALLOC_ settings keep glibc from returning and re-faulting the large
+# buffers of every step (measured here: 2.7 s per step instead of 3.3-3.6).
 MALLOC := MALLOC_TRIM_THRESHOLD_=68719476736 MALLOC_TOP_PAD_=1073741824
 default-model:
 	$(MALLOC) tplsd train --config default --out runs/default --resume auto
 	$(MALLOC) tplsd train --config default-finetune --out runs/default-finetune --resume auto
 	$(MALLOC) tplsd train --config default-zoom --out runs/default-zoom --resume auto
 	$(MALLOC) tplsd train --config default-zoom2 --out runs/default-zoom2 --resume auto
-	tplsd export runs/default-zoom2/last.pt python/tplsd/models/default.onnx --input-size 320 \
+	tplsd export runs/default-zoom2/last.pt runs/default-zoom2/last.onnx --input-size 320 \
+		--family tplsd-default --calibrate
+	$(MALLOC) tplsd train --config default-whole --out runs/default-whole --resume auto
+	tplsd export runs/default-whole/last.pt python/tplsd/models/default.onnx --input-size 320 \
 		--family tplsd-default --calibrate
