@@ -305,6 +305,11 @@ def test_init_from_an_exported_onnx_file(tmp_path):
     ck = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
     assert ck["frozen_bn"] == folded and ck["step"] == 2
     assert torch.equal(ck["model"][name + ".running_var"], model.state_dict()[name + ".running_var"])
+    # a fine-tune of that checkpoint keeps them frozen too (their statistics are still not real)
+    train(small(1, f"model.init='{tmp_path / 'a' / 'last.pt'}'", "run.max_steps=1"), tmp_path / "c", progress=False)
+    ck2 = torch.load(tmp_path / "c" / "last.pt", weights_only=False)
+    assert ck2["frozen_bn"] == folded and ck2["step"] == 1
+    assert torch.equal(ck2["model"][name + ".running_var"], model.state_dict()[name + ".running_var"])
     (tmp_path / "bad.onnx").write_bytes(b"not onnx")
     with pytest.raises(ValueError, match="model.init = '.*bad.onnx': .*bad.onnx: not a readable ONNX file"):
         train(small(1, f"model.init='{tmp_path / 'bad.onnx'}'"), tmp_path / "b", progress=False)

@@ -156,7 +156,8 @@ def init_weights(model: torch.nn.Module, path: os.PathLike) -> List[str]:
     ``tplsd export`` such as the packaged default model, into ``model`` to fine-tune it: a fresh
     optimiser, schedule and epoch count, unlike ``--resume``. Returns the batch norms to keep
     frozen: for an ONNX file those the exporter folded into convolutions
-    (:func:`tplsd.train.export.load_onnx_weights`), for a checkpoint none."""
+    (:func:`tplsd.train.export.load_onnx_weights`), for a checkpoint those it kept frozen (a run
+    that itself started from an ONNX file)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"model.init = {str(path)!r}: no such checkpoint or ONNX file")
@@ -170,7 +171,7 @@ def init_weights(model: torch.nn.Module, path: os.PathLike) -> List[str]:
         model.load_state_dict(ckpt["model"])
     except RuntimeError as e:  # torch lists the missing, unexpected and mis-shaped weights
         raise ValueError(f"model.init = {str(path)!r} does not fit the configured model: {str(e)[:1000]}") from None
-    return []
+    return list(ckpt.get("frozen_bn", []))
 
 
 def _dataset(cfg, which: str, seed: int, stride: int):
