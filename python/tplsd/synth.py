@@ -695,9 +695,9 @@ def _ground_truth(cv: _Canvas, ids, means, min_contrast, min_length, split_t_jun
     if not segs:
         return np.zeros((0, 4))
     if split_t_junctions:
-        lines = _split_at_junctions(_merge_duplicates(np.array(segs, np.float64), gap=-1.0), min_length)
+        lines = _split_at_junctions(_join_collinear(np.array(segs, np.float64), gap=-1.0), min_length)
     else:
-        lines = _merge_duplicates(np.array(segs, np.float64))
+        lines = _join_collinear(np.array(segs, np.float64))
     # Joining can overshoot the border by float rounding; clip back.
     lines[:, [0, 2]] = lines[:, [0, 2]].clip(0, cv.w - 1)
     lines[:, [1, 3]] = lines[:, [1, 3]].clip(0, cv.h - 1)
@@ -787,7 +787,7 @@ def clip_lines(lines: np.ndarray, w: int, h: int, min_length: float = 0.0, *, re
     return (out[idx], idx) if return_index else out[idx].astype(np.float32)
 
 
-def _merge_duplicates(lines, angle_tol=math.radians(2.0), dist_tol=1.0, gap=1.0):
+def _join_collinear(lines, angle_tol=math.radians(2.0), dist_tol=1.0, gap=1.0):
     """Join collinear segments that overlap or meet end to end (within ``gap``), longest first,
     until nothing changes: edges shared by two surfaces were found twice, and an edge whose
     neighbouring surface changes along it was found in pieces. ``gap=-1`` joins only segments
