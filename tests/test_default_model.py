@@ -31,7 +31,7 @@ def test_detect_without_a_model_uses_the_default():
     full = tplsd.detect(EXAMPLES / "room.png", threshold=0.01)
     rep = M.evaluate([{"filename": "room.png", "lines": full.lines, "scores": full.scores}], example_gt(),
                      metrics=("sap",))
-    assert rep["sAP10"] > 31, rep["sAP10"]  # 36.2 when the model was made
+    assert rep["sAP10"] > 30, rep["sAP10"]  # 34.2 when the model was made
 
 
 def test_cli_detect_without_model(tmp_path, capsys):
@@ -44,8 +44,8 @@ def test_cli_detect_without_model(tmp_path, capsys):
 
 def test_default_model_on_real_images_stays_at_its_measured_level(shared):
     """The 49 real Wireframe images (never seen in training; the model saw synthetic scenes only):
-    a regression guard a little below what MODEL_CARD.md reports (sAP10 11.3, LAP 14.6, FH 0.601).
-    That is still below OpenCV's LSD there on LAP and FH (sAP10: level); benches/compare_models.py has the full comparison."""
+    a regression guard a little below what MODEL_CARD.md reports (sAP10 11.6, LAP 14.8, FH 0.606).
+    That is still below OpenCV's LSD there on LAP and FH (sAP10: a little above); benches/compare_models.py has the full comparison."""
     from tplsd.io import load_ground_truth
 
     gt = load_ground_truth(shared / "data" / "wireframe" / "test49.json")
@@ -55,7 +55,7 @@ def test_default_model_on_real_images_stays_at_its_measured_level(shared):
         r = det(shared / "data" / "wireframe" / "images" / g["filename"], threshold=0.01)
         preds.append({"filename": g["filename"], "lines": r.lines, "scores": r.scores})
     rep = M.evaluate(preds, gt, fh_thresholds=[round(0.02 * i, 2) for i in range(1, 50)])
-    assert rep["sAP10"] > 10.0 and rep["LAP"] > 13.0 and rep["FH"] > 0.58, {k: rep[k] for k in ("sAP10", "LAP", "FH")}
+    assert rep["sAP10"] > 10.5 and rep["LAP"] > 13.0 and rep["FH"] > 0.58, {k: rep[k] for k in ("sAP10", "LAP", "FH")}
 
 
 def test_cli_detect_refuses_inputs_whose_outputs_would_collide(tmp_path, capsys):
