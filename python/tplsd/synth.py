@@ -791,7 +791,7 @@ def _join_collinear(lines, angle_tol=math.radians(2.0), dist_tol=1.0, gap=1.0):
     """Join collinear segments that overlap or meet end to end (within ``gap``), longest first,
     until nothing changes: edges shared by two surfaces were found twice, and an edge whose
     neighbouring surface changes along it was found in pieces. ``gap=-1`` joins only segments
-    that overlap by more than a pixel (the first convention)."""
+    that overlap by at least a pixel (the first convention)."""
     while True:
         order = np.argsort(-np.hypot(lines[:, 2] - lines[:, 0], lines[:, 3] - lines[:, 1]))
         out = np.zeros((0, 4))
