@@ -1,6 +1,8 @@
 """Plain reference implementations that the fast code is checked against. Written for clarity,
 not speed: numpy (and PyTorch's max_pool2d where installed), loops where a loop is clearer."""
 
+import math
+
 import numpy as np
 
 
@@ -53,8 +55,61 @@ def clip_segment(x1, y1, x2, y2, w, h):
     return [s[0], s[1], e[0], e[1]]
 
 
+def bilinear(m, x, y):
+    """m at (x, y), bilinear, pixels outside the map counting as 0 (float64)."""
+    h, w = m.shape
+    x0, y0 = math.floor(x), math.floor(y)
+    fx, fy = x - x0, y - y0
+    v = 0.0
+    for dx, dy, wt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        if 0 <= x0 + dx < w and 0 <= y0 + dy < h:
+            v += wt * float(m[y0 + dy, x0 + dx])
+    return v
+
+
+def snap(seg, line, reach, step=0.25, margin=0.15):
+    """Segment [x1, y1, x2, y2] (map pixels, float32) moved sideways onto the ridge of the line map
+    (probabilities): at k = max(6, floor(L / 2)) points along its middle 1 - 2 * margin, the offset
+    across it in -reach..reach (steps of `step`) with the highest bilinear value, refined by a
+    parabola through the values 1 px either side, is kept when it is not at either end of the range; a straight
+    line fitted to the kept offsets (least squares, weights value^2) moves each end by its value
+    there, unless that is more than `reach` or fewer than 3 points were kept."""
+    a, b = np.array(seg[:2], np.float64), np.array(seg[2:], np.float64)
+    L = float(np.hypot(*(b - a)))
+    last = int(math.floor(2 * reach / step + 1e-6))
+    if L < 4 or last < 2:
+        return seg
+    u = (b - a) / L
+    n = np.array([-u[1], u[0]])
+    k = max(6, int(math.floor(L / 2)))
+    t0, t1 = margin * L, (1 - margin) * L
+    ts, offs, ws = [], [], []
+    for i in range(k):
+        t = t0 + i * (t1 - t0) / (k - 1)
+        p = a + u * t
+        v = [bilinear(line, *(p + n * (-reach + j * step))) for j in range(last + 1)]
+        jm = int(np.argmax(v))
+        if jm in (0, last):
+            continue
+        om = -reach + jm * step
+        c = p + n * om
+        y0, y1, y2 = bilinear(line, *(c - n)), v[jm], bilinear(line, *(c + n))
+        den = y0 - 2 * y1 + y2
+        frac = min(max(0.5 * (y0 - y2) / den, -0.5), 0.5) if abs(den) > 1e-12 else 0.0
+        ts.append(t); offs.append(om + frac); ws.append(y1 * y1)
+    if len(ts) < 3:
+        return seg
+    t, o, w = map(np.array, (ts, offs, ws))
+    A = np.stack([np.ones_like(t), t], 1) * np.sqrt(w)[:, None]
+    (c0, c1), *_ = np.linalg.lstsq(A, o * np.sqrt(w), rcond=None)
+    s0, s1 = c0, c0 + c1 * L
+    if not (abs(s0) <= reach and abs(s1) <= reach):
+        return seg
+    return [np.float32(v) for v in (*(a + n * s0), *(b + n * s1))]
+
+
 def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold=0.25, top_k=None,
-           min_length=0.0, scale=(1.0, 1.0), clip=True, canonical=True, nms=nms_keep):
+           min_length=0.0, snap_reach=0.0, scale=(1.0, 1.0), clip=True, canonical=True, nms=nms_keep):
     """TP-LSD / M-LSD decoding, step by step."""
     root = root.astype(np.float32)
     f = sigmoid if logits else (lambda a: a.astype(np.float32))
@@ -77,7 +132,10 @@ def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold
         if min_length > 0 and np.sqrt((d[0] - d[2]) ** 2 + (d[1] - d[3]) ** 2) <= min_length:
             continue
         x, y = np.float32(c), np.float32(r)
-        seg = [(x + d[0]) * sx, (y + d[1]) * sy, (x + d[2]) * sx, (y + d[3]) * sy]
+        m = [x + d[0], y + d[1], x + d[2], y + d[3]]  # map pixels
+        if snap_reach > 0:
+            m = snap(m, f(line), snap_reach)
+        seg = [m[0] * sx, m[1] * sy, m[2] * sx, m[3] * sy]
         if clip:
             seg = clip_segment(*seg, np.float32(w) * sx, np.float32(h) * sy) or seg
         if canonical and (seg[2] < seg[0] or (seg[2] == seg[0] and seg[3] < seg[1])):

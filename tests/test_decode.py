@@ -170,3 +170,76 @@ def test_decode_releases_the_gil():
     t.join()
     # With the GIL held during decode this loop could only run between the calls.
     assert ticks > 10_000, ticks
+
+
+def _smooth_line_map(rng, h, w, passes=3):
+    """Random maps with ridges: noise blurred by repeated 3x3 box filters, scaled to 0..1."""
+    a = rng.random((h, w))
+    for _ in range(passes):
+        p = np.pad(a, 1, mode="edge")
+        a = sum(p[dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3)) / 9
+    return ((a - a.min()) / (a.max() - a.min() + 1e-12)).astype(np.float32)
+
+
+@pytest.mark.parametrize("cfg", [dict(snap=3.0), dict(snap=1.0, scale=(2.0, 1.5)), dict(snap=2.0, logits=True),
+                                 dict(snap=3.0, clip=False, canonical_order=False)])
+@pytest.mark.parametrize("seed", range(4))
+def test_snap_equals_reference_on_random_maps(cfg, seed):
+    rng = np.random.default_rng(100 + seed)
+    h, w = [(64, 64), (40, 90), (96, 48), (24, 60)][seed]
+    root = rng.random((h, w)).astype(np.float32)
+    line = _smooth_line_map(rng, h, w, passes=seed % 3 + 1)
+    disp = rng.normal(0, 8, (4, h, w)).astype(np.float32)
+    if cfg.get("logits"):
+        root, line = root * 8 - 4, line * 8 - 4
+    got, scores = tplsd.decode(root, disp, line, threshold=0.0, **cfg)
+    kw = _ref_kwargs(cfg)
+    kw["threshold"] = 0.0
+    ref, ref_scores = ref_decode(root, disp, line, snap_reach=cfg["snap"], **kw)
+    plain, _ = tplsd.decode(root, disp, line, threshold=0.0, **{k: v for k, v in cfg.items() if k != "snap"})
+    assert got.shape == ref.shape == plain.shape and len(got) > 20
+    # float64 inside both (equal here to the last bit without logits, where the sigmoids may differ)
+    np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0)
+    np.testing.assert_array_max_ulp(scores, ref_scores, maxulp=2)  # two roundings of exp (logits)
+    moved = np.abs(got - plain).max(1) > 1e-3
+    assert moved.sum() >= 5, "snap should move some segments on maps with ridges"
+    # sideways only: each end moves across the original segment, by at most the reach (map pixels)
+    if not cfg.get("clip", True):
+        a, b = plain[:, :2], plain[:, 2:]
+        u = (b - a) / np.hypot(*(b - a).T)[:, None]
+        along = lambda d: (d * u).sum(1)
+        np.testing.assert_allclose(along(got[:, :2] - a), 0, atol=1e-3)
+        np.testing.assert_allclose(along(got[:, 2:] - b), 0, atol=1e-3)
+        assert np.abs(got - plain).max() <= cfg["snap"] + 1e-3
+
+
+def test_snap_moves_a_segment_sideways_onto_the_ridge():
+    h, w = 64, 96
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    # a ridge along y = 30.6 + 0.05 (x - 48): a slightly tilted line
+    ridge = 30.6 + 0.05 * (xx - 48)
+    line = np.exp(-0.5 * ((yy - ridge) / 1.2) ** 2).astype(np.float32)
+    root = np.zeros((h, w), np.float32)
+    root[32, 48] = 0.9
+    disp = np.zeros((4, h, w), np.float32)
+    disp[:, 32, 48] = [-30, -1, 30, -1]  # decodes to (18, 31) - (78, 31): off the ridge by up to 1.9 px
+    plain, _ = tplsd.decode(root, disp, line)
+    (x1, y1, x2, y2), = tplsd.decode(root, disp, line, snap=3.0)[0].tolist()
+    assert plain.tolist() == [[18.0, 31.0, 78.0, 31.0]]
+    # moved along the normal of the original segment (vertical here) onto the ridge
+    assert (x1, x2) == (18.0, 78.0)
+    assert abs(y1 - (30.6 - 1.5)) < 0.05 and abs(y2 - (30.6 + 1.5)) < 0.05
+    # out of reach: a reach of 1 px leaves it where it was
+    assert tplsd.decode(root, disp, line, snap=1.0)[0].tolist() == plain.tolist()
+    # a map without a ridge near it (flat) leaves it too
+    assert tplsd.decode(root, disp, np.full((h, w), 0.5, np.float32), snap=3.0)[0].tolist() == plain.tolist()
+
+
+def test_snap_needs_a_line_map_and_a_valid_reach():
+    root = np.zeros((8, 8), np.float32)
+    disp = np.zeros((4, 8, 8), np.float32)
+    with pytest.raises(tplsd.InvalidValueError, match="snap = 2 needs a line map"):
+        tplsd.decode(root, disp, snap=2.0)
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(tplsd.InvalidValueError, match="snap must be finite and >= 0"):
+            tplsd.decode(root, disp, np.zeros((8, 8), np.float32), snap=bad)

@@ -90,6 +90,8 @@ def test_detect_function_and_options(mlsd_dir, wireframe):
     assert all(tuple(l) in kept for l in fewer.lines.tolist()) and np.all(np.diff(fewer.scores) <= 0)
     with pytest.raises(tplsd.InvalidValueError, match="dedupe"):  # at construction, not at the first call
         tplsd.Detector(model, spec="mlsd", dedupe=float("nan"))
+    with pytest.raises(tplsd.InvalidValueError, match="snap = 3 needs a line map"):  # M-LSD has none
+        tplsd.Detector(model, spec="mlsd", snap=3.0)
     with pytest.raises(tplsd.InvalidValueError, match='unknown decoder option "treshold"'):
         tplsd.Detector(model, spec="mlsd", treshold=0.5)
 
@@ -177,6 +179,9 @@ def test_cli_detect_reports_bad_images_and_keeps_going(mlsd_dir, wireframe, tmp_
     rc = cli(["detect", str(src / images(wireframe)[0].name), "--model", str(mlsd_dir / "mlsd_tiny_512_maps.onnx"),
               "--spec", "mlsd", "--dedupe", "-1"])
     assert rc == 2 and "dedupe must be finite and >= 0" in capsys.readouterr().err
+    rc = cli(["detect", str(src / images(wireframe)[0].name), "--model", str(mlsd_dir / "mlsd_tiny_512_maps.onnx"),
+              "--spec", "mlsd", "--snap", "2"])
+    assert rc == 2 and "snap = 2 needs a line map" in capsys.readouterr().err
 
 
 def test_without_a_packaged_model_the_error_says_what_to_do(tmp_path, capsys, wireframe, monkeypatch):

@@ -65,7 +65,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         return 2
     try:
         det = Detector(model, args.spec, provider=args.provider, threads=args.threads,
-                       threshold=args.threshold, top_k=args.top_k, min_length=args.min_length, dedupe=args.dedupe)
+                       threshold=args.threshold, top_k=args.top_k, min_length=args.min_length, dedupe=args.dedupe, snap=args.snap)
     except TplsdError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -221,8 +221,11 @@ def _cmd_export(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"tplsd export: {e}", file=sys.stderr)
         return 2
+    # calibrate with the decoding the spec will hold
     if args.dedupe is not None:
-        cfg["decode"]["dedupe"] = args.dedupe  # calibrate with the decoding the spec will hold
+        cfg["decode"]["dedupe"] = args.dedupe
+    if args.snap is not None:
+        cfg["decode"]["snap"] = args.snap
     threshold = args.threshold
     if args.calibrate:
         from .train.trainer import calibrate_threshold
@@ -235,8 +238,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
         print(f"calibrated threshold {threshold:.4f} (best sF10 on the validation set)", file=sys.stderr)
     if args.input_size:
         model.cfg.input_size = int(args.input_size)
-    decode = {k: v for k, v in (("threshold", threshold), ("min_length", args.min_length), ("dedupe", args.dedupe))
-              if v is not None}
+    decode = {k: v for k, v in (("threshold", threshold), ("min_length", args.min_length), ("dedupe", args.dedupe),
+                                ("snap", args.snap)) if v is not None}
     spec = export_onnx(model, args.output, family=args.family or f"tplsd-{cfg['model']['name']}", decode=decode,
                        dynamic=args.dynamic)
     print(f"wrote {args.output} ({Path(args.output).stat().st_size / 1e6:.1f} MB, input {spec['input_size']})",
@@ -279,8 +282,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--top-k", type=int, help="keep at most K segments per image (default: the spec's)")
     d.add_argument("--min-length", type=float, help="drop segments not longer than this, in map pixels "
                                                     "(default: the spec's)")
-    d.add_argument("--dedupe", type=float, help="drop segments whose endpoints both lie within D map pixels of a "
+    d.add_argument("--dedupe", type=float, metavar="D", help="drop segments whose endpoints both lie within D map pixels of a "
                                                 "better one, 0 = off (default: the spec's)")
+    d.add_argument("--snap", type=float, metavar="S", help="move segments sideways onto the line map's ridge, at most S map "
+                                              "pixels, 0 = off (default: the spec's)")
     d.add_argument("--json", metavar="OUT.json", help="write [{filename, width, height, lines, scores}] "
                                                        "(the format tplsd eval reads; filename: the file's name)")
     d.add_argument("--draw", metavar="OUT_DIR", help="write an overlay OUT_DIR/<stem>.png per image")
@@ -336,6 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--min-length", type=float, help="default minimum length (map pixels) stored in the spec")
     x.add_argument("--dedupe", type=float, help="default dedupe distance (map pixels) stored in the spec, also used by "
                                                 "--calibrate: drop segments lying on a better one (default 0 = off)")
+    x.add_argument("--snap", type=float, help="default snap reach (map pixels) stored in the spec, also used by "
+                                              "--calibrate: move segments onto the line map's ridge (default 0 = off)")
     x.add_argument("--family", help="model family name stored in the spec (default tplsd-<variant>)")
     x.add_argument("--dynamic", action="store_true", help="dynamic batch and input size in the graph "
                                                           "(the spec still names one input size)")

@@ -42,6 +42,12 @@ pub struct DecodeConfig {
     /// displacement targets along the whole segment (`EncodeConfig::along_radius`), whose roots
     /// away from the midpoint repeat the segment. 0 disables it (TP-LSD, M-LSD).
     pub dedupe: f32,
+    /// When positive, move each segment sideways onto the ridge of the line map, at most this many
+    /// map pixels at either end: the ridge's offset across the segment, found at points along its
+    /// middle 70% (to a sub-pixel peak), is fitted with a straight line (weighted by the line
+    /// map's value there), and each end moves across the segment by the fit's value there; the
+    /// extent along the segment does not change. Needs a line map. 0 disables it (TP-LSD, M-LSD).
+    pub snap: f32,
     /// Map-to-image scale `[sx, sy]`: image coordinate = map coordinate * scale.
     pub scale: [f32; 2],
     /// Clip segments to the image `[0, W_map * sx] x [0, H_map * sy]`, keeping their direction.
@@ -68,6 +74,7 @@ impl DecodeConfig {
             top_k: None,
             min_length: 0.0,
             dedupe: 0.0,
+            snap: 0.0,
             scale: [1.0, 1.0],
             clip: true,
             canonical_order: true,
@@ -107,6 +114,9 @@ impl DecodeConfig {
         }
         if !(self.dedupe.is_finite() && self.dedupe >= 0.0) {
             return Err(Error::InvalidValue(format!("dedupe must be finite and >= 0, got {}", self.dedupe)));
+        }
+        if !(self.snap.is_finite() && self.snap >= 0.0) {
+            return Err(Error::InvalidValue(format!("snap must be finite and >= 0, got {}", self.snap)));
         }
         if !self.scale.iter().all(|s| s.is_finite() && *s > 0.0) {
             return Err(Error::InvalidValue(format!("scale must be finite and > 0, got {:?}", self.scale)));
@@ -468,6 +478,13 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
     let (bw, bh) = (w as f32 * cfg.scale[0], h as f32 * cfg.scale[1]);
     let (mut keys, row_major) = select(maps, cfg)?;
     sort_keys(&mut keys, row_major);
+    let snap_line = match (&maps.line, cfg.snap > 0.0) {
+        (_, false) => None,
+        (Some(l), true) => Some(l),
+        (None, true) => {
+            return Err(Error::InvalidValue(format!("snap = {} needs a line map; these maps have none", cfg.snap)));
+        }
+    };
     let channels = [0, 1, 2, 3].map(|c| maps.disp.index_axis(Axis(0), c));
     let mut out = Vec::with_capacity(keys.len());
     let mut kept: Vec<Segment> = Vec::new(); // in map pixels, for `dedupe`
@@ -482,7 +499,10 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
             continue;
         }
         let (x, y) = (col as f32, row as f32);
-        let m = Segment::new(x + d[0], y + d[1], x + d[2], y + d[3], key_score(key)); // map pixels
+        let mut m = Segment::new(x + d[0], y + d[1], x + d[2], y + d[3], key_score(key)); // map pixels
+        if let Some(line) = snap_line {
+            m = snap(m, line, cfg.logits, cfg.snap);
+        }
         if cfg.dedupe > 0.0 {
             let covered =
                 |k: &Segment| k.distance_to_point(m.start) <= cfg.dedupe && k.distance_to_point(m.end) <= cfg.dedupe;
@@ -501,6 +521,94 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
         out.push(if cfg.canonical_order { s.canonical() } else { s });
     }
     Ok(out)
+}
+
+/// Spacing of the offsets [`snap`] tries across a segment, in map pixels.
+const SNAP_STEP: f64 = 0.25;
+/// The share of a segment's length at each end that [`snap`] leaves out: near a junction the
+/// ridge of the other line would pull the fit.
+const SNAP_MARGIN: f64 = 0.15;
+
+/// The line map at `p` (map coordinates), bilinear; pixels outside the map count as 0.
+fn bilinear(line: &ArrayView2<f32>, p: glam::DVec2, logits: bool) -> f64 {
+    let (h, w) = line.dim();
+    let (x0, y0) = (p.x.floor(), p.y.floor());
+    let (fx, fy) = (p.x - x0, p.y - y0);
+    let mut v = 0.0;
+    // This order of the four terms is the reference's (tests/reference.py), for equal sums.
+    for (dx, dy, wt) in
+        [(0, 0, (1.0 - fx) * (1.0 - fy)), (1, 0, fx * (1.0 - fy)), (0, 1, (1.0 - fx) * fy), (1, 1, fx * fy)]
+    {
+        let (xi, yi) = (x0 as i64 + dx, y0 as i64 + dy);
+        if xi >= 0 && yi >= 0 && (xi as usize) < w && (yi as usize) < h {
+            let l = line[[yi as usize, xi as usize]];
+            v += wt * (if logits { sigmoid(l) } else { l }) as f64;
+        }
+    }
+    v
+}
+
+/// `seg` (map pixels) moved sideways onto the line map's ridge; see [`DecodeConfig::snap`].
+/// Unchanged when the segment is shorter than 4 map pixels, when fewer than 3 of its sample
+/// points see a ridge inside the reach (a maximum that is not at either end of the offsets), or
+/// when the fit would move an end by more than `reach`.
+fn snap(seg: Segment, line: &ArrayView2<f32>, logits: bool, reach: f32) -> Segment {
+    let (a, b) = (seg.start.as_dvec2(), seg.end.as_dvec2());
+    let len = a.distance(b);
+    let reach = reach as f64;
+    let last = (2.0 * reach / SNAP_STEP + 1e-6).floor() as usize; // offsets 0..=last
+    if len < 4.0 || last < 2 {
+        return seg;
+    }
+    let u = (b - a) / len;
+    let n = glam::DVec2::new(-u.y, u.x);
+    let k = ((len / 2.0).floor() as usize).max(6);
+    let (t0, t1) = (SNAP_MARGIN * len, (1.0 - SNAP_MARGIN) * len);
+    let mut v = vec![0.0; last + 1];
+    // Weighted least squares of offset = c0 + c1 t: sums of w, w t, w t^2, w o, w t o (w = value^2).
+    let (mut sw, mut st, mut stt, mut so, mut sto, mut count) = (0.0, 0.0, 0.0, 0.0, 0.0, 0);
+    for i in 0..k {
+        let t = t0 + i as f64 * (t1 - t0) / (k - 1) as f64;
+        let p = a + u * t;
+        for (j, vj) in v.iter_mut().enumerate() {
+            *vj = bilinear(line, p + n * (-reach + j as f64 * SNAP_STEP), logits);
+        }
+        let mut jm = 0;
+        for j in 1..=last {
+            if v[j] > v[jm] {
+                jm = j;
+            }
+        }
+        if jm == 0 || jm == last {
+            continue; // the map rises toward the edge of the reach: no ridge within it
+        }
+        // Sub-pixel peak: a parabola through the values one map pixel either side of it.
+        let om = -reach + jm as f64 * SNAP_STEP;
+        let c = p + n * om;
+        let (y0, y1, y2) = (bilinear(line, c - n, logits), v[jm], bilinear(line, c + n, logits));
+        let den = y0 - 2.0 * y1 + y2;
+        let frac = if den.abs() > 1e-12 { (0.5 * (y0 - y2) / den).clamp(-0.5, 0.5) } else { 0.0 };
+        let o = om + frac;
+        let wt = y1 * y1;
+        sw += wt;
+        st += wt * t;
+        stt += wt * t * t;
+        so += wt * o;
+        sto += wt * t * o;
+        count += 1;
+    }
+    let det = sw * stt - st * st;
+    if count < 3 || det.is_nan() || det <= 0.0 {
+        return seg;
+    }
+    let c1 = (sw * sto - st * so) / det;
+    let c0 = (so - c1 * st) / sw;
+    let (s0, s1) = (c0, c0 + c1 * len);
+    if s0.is_nan() || s1.is_nan() || s0.abs() > reach || s1.abs() > reach {
+        return seg;
+    }
+    let (p, q) = ((a + n * s0).as_vec2(), (b + n * s1).as_vec2());
+    Segment::new(p.x, p.y, q.x, q.y, seg.score)
 }
 
 /// Decodes many images in parallel (rayon). The result for image `i` is at index `i`.
@@ -669,5 +777,31 @@ mod tests {
             assert!(want.len() < all.len());
             assert_eq!(got, want);
         }
+    }
+
+    #[test]
+    fn snap_moves_a_segment_sideways_onto_the_line_maps_ridge() {
+        let (h, w) = (64, 96);
+        // A ridge along y = 30.6 + 0.05 (x - 48); the decoded segment runs along y = 31.
+        let line = Array2::from_shape_fn((h, w), |(y, x)| {
+            let d = (y as f32 - (30.6 + 0.05 * (x as f32 - 48.0))) / 1.2;
+            (-0.5 * d * d).exp()
+        });
+        let mut root = Array2::<f32>::zeros((h, w));
+        root[[32, 48]] = 0.9;
+        let mut disp = Array3::<f32>::zeros((4, h, w));
+        for (c, v) in [-30.0, -1.0, 30.0, -1.0].into_iter().enumerate() {
+            disp[[c, 32, 48]] = v;
+        }
+        let maps = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
+        let at = |snap: f32| decode(&maps, &DecodeConfig { snap, ..DecodeConfig::tplsd() }).unwrap()[0].to_array();
+        assert_eq!(at(0.0), [18.0, 31.0, 78.0, 31.0]);
+        let [x1, y1, x2, y2] = at(3.0);
+        assert_eq!((x1, x2), (18.0, 78.0)); // across the segment only
+        assert!((y1 - 29.1).abs() < 0.05 && (y2 - 32.1).abs() < 0.05, "{y1} {y2}");
+        assert_eq!(at(1.0), at(0.0)); // the ridge is out of reach at the left end
+        let none = Maps::new(root.view(), disp.view(), None).unwrap();
+        let e = decode(&none, &DecodeConfig { snap: 3.0, ..DecodeConfig::tplsd() }).unwrap_err();
+        assert!(e.to_string().contains("needs a line map"), "{e}");
     }
 }

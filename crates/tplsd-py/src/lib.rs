@@ -66,6 +66,7 @@ fn decode_config(
                 "top_k" => c.top_k = Some(v.extract()?),
                 "min_length" => c.min_length = v.extract()?,
                 "dedupe" => c.dedupe = v.extract()?,
+                "snap" => c.snap = v.extract()?,
                 "scale" => {
                     c.scale = match v.extract::<f32>() {
                         Ok(s) => [s, s],
@@ -297,7 +298,8 @@ impl Detector {
 
     /// check_options(options): raises the error that detecting with these decoder options would.
     fn check_options(&self, options: &Bound<'_, PyDict>) -> PyResult<()> {
-        decode_config(self.inner.spec().decode.clone(), None, Some(options)).map(|_| ())
+        let cfg = decode_config(self.inner.spec().decode.clone(), None, Some(options))?;
+        self.inner.spec().check_decode(&cfg).map_err(to_py)
     }
 
     /// detect_path(path, options=None) -> (lines, scores, (width, height))

@@ -96,6 +96,19 @@ pub struct ModelSpec {
 }
 
 impl ModelSpec {
+    /// Checks decoder settings for this model: their ranges, and that what they need exists
+    /// (`snap` needs a line output).
+    pub fn check_decode(&self, cfg: &DecodeConfig) -> Result<()> {
+        cfg.validate()?;
+        if cfg.snap > 0.0 && self.line_output.is_none() {
+            return Err(Error::InvalidValue(format!(
+                "snap = {} needs a line map, and this model's spec names no line output",
+                cfg.snap
+            )));
+        }
+        Ok(())
+    }
+
     /// TP-LSD as published: BGR, NCHW, lighting normalisation, bilinear resize, outputs
     /// `root`, `disp`, `line` (the names `tplsd export` writes), TP-LSD decoding.
     pub fn tplsd() -> Self {
@@ -146,7 +159,7 @@ impl ModelSpec {
     pub fn from_json(text: &str, origin: &Path) -> Result<Self> {
         let spec: ModelSpec =
             serde_json::from_str(text).map_err(|e| Error::format(origin, format!("invalid model spec: {e}")))?;
-        spec.decode.validate().map_err(|e| Error::format(origin, e.to_string()))?;
+        spec.check_decode(&spec.decode).map_err(|e| Error::format(origin, e.to_string()))?;
         Ok(spec)
     }
 
