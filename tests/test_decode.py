@@ -243,3 +243,61 @@ def test_snap_needs_a_line_map_and_a_valid_reach():
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(tplsd.InvalidValueError, match="snap must be finite and >= 0"):
             tplsd.decode(root, disp, np.zeros((8, 8), np.float32), snap=bad)
+
+
+@pytest.mark.parametrize("cfg", [dict(extend=0.5), dict(extend=0.3, snap=3.0, scale=(2.0, 1.5)),
+                                 dict(extend=0.6, logits=True), dict(extend=0.5, snap=2.0, dedupe=1.5)])
+@pytest.mark.parametrize("seed", range(3))
+def test_extend_equals_reference_on_random_maps(cfg, seed):
+    rng = np.random.default_rng(200 + seed)
+    h, w = [(64, 64), (40, 90), (24, 60)][seed]
+    root = rng.random((h, w)).astype(np.float32)
+    line = _smooth_line_map(rng, h, w, passes=seed + 1)
+    disp = rng.normal(0, 8, (4, h, w)).astype(np.float32)
+    if cfg.get("logits"):
+        root, line = root * 8 - 4, line * 8 - 4
+    got, scores = tplsd.decode(root, disp, line, threshold=0.0, **cfg)
+    kw = _ref_kwargs(cfg)
+    kw["threshold"] = 0.0
+    ref, ref_scores = ref_decode(root, disp, line, snap_reach=cfg.get("snap", 0.0), extend_tau=cfg["extend"], **kw)
+    if cfg.get("dedupe"):  # the reference has no dedupe: compare with it off, then check dedupe keeps a subset
+        all_, _ = tplsd.decode(root, disp, line, threshold=0.0, **{k: v for k, v in cfg.items() if k != "dedupe"})
+        np.testing.assert_allclose(all_, ref, atol=1e-4, rtol=0)
+        assert 0 < len(got) < len(all_) and {tuple(l) for l in got.tolist()} <= {tuple(l) for l in all_.tolist()}
+        return
+    np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0)
+    np.testing.assert_array_max_ulp(scores, ref_scores, maxulp=2)
+    plain, _ = tplsd.decode(root, disp, line, threshold=0.0, **{k: v for k, v in cfg.items() if k != "extend"})
+    length = lambda a: np.hypot(a[:, 2] - a[:, 0], a[:, 3] - a[:, 1])
+    assert (length(got) > length(plain) + 1e-3).sum() >= 3, "extend should grow some segments on maps with ridges"
+
+
+def test_extend_grows_a_segment_to_where_its_line_ends_and_not_past_a_corner():
+    h, w = 64, 96
+    line = np.zeros((h, w), np.float32)
+    # a horizontal line from x = 10 to 80 at y = 30 (3 px wide ridge), meeting a vertical one at x = 80
+    line[29:32, 10:81] = [0.6], [1.0], [0.6]
+    line[10:50, 79:82] = [0.6, 1.0, 0.6]
+    root = np.zeros((h, w), np.float32)
+    root[30, 40] = 0.9
+    disp = np.zeros((4, h, w), np.float32)
+    disp[:, 30, 40] = [-10, 0, 10, 0]  # decodes to (30, 30) - (50, 30): a piece of the line
+    (x1, y1, x2, y2), = tplsd.decode(root, disp, line, extend=0.5)[0].tolist()
+    assert (y1, y2) == (30.0, 30.0)
+    # left: the ridge holds up to x = 10, where the line ends; the end stops there, less 1.5
+    assert x1 == 11.5
+    # right: at x = 79 the vertical line's ridge runs across the walk, so the map no longer peaks on
+    # the segment's line; the end stops at x = 78, less 1.5, short of the corner rather than past it
+    assert x2 == 76.5
+    # the map must exceed the threshold: at 1 (the ridge's height) nothing grows
+    assert tplsd.decode(root, disp, line, extend=1.0)[0].tolist() == [[30.0, 30.0, 50.0, 30.0]]
+
+
+def test_extend_needs_a_line_map_and_a_valid_threshold():
+    root = np.zeros((8, 8), np.float32)
+    disp = np.zeros((4, 8, 8), np.float32)
+    with pytest.raises(tplsd.InvalidValueError, match="extend = 0.5 needs a line map"):
+        tplsd.decode(root, disp, extend=0.5)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(tplsd.InvalidValueError, match="extend must be finite and >= 0"):
+            tplsd.decode(root, disp, np.zeros((8, 8), np.float32), extend=bad)

@@ -92,6 +92,8 @@ def test_detect_function_and_options(mlsd_dir, wireframe):
         tplsd.Detector(model, spec="mlsd", dedupe=float("nan"))
     with pytest.raises(tplsd.InvalidValueError, match="snap = 3 needs a line map"):  # M-LSD has none
         tplsd.Detector(model, spec="mlsd", snap=3.0)
+    with pytest.raises(tplsd.InvalidValueError, match="extend = 0.5 needs a line map"):
+        tplsd.Detector(model, spec="mlsd", extend=0.5)
     with pytest.raises(tplsd.InvalidValueError, match='unknown decoder option "treshold"'):
         tplsd.Detector(model, spec="mlsd", treshold=0.5)
 

@@ -65,7 +65,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         return 2
     try:
         det = Detector(model, args.spec, provider=args.provider, threads=args.threads,
-                       threshold=args.threshold, top_k=args.top_k, min_length=args.min_length, dedupe=args.dedupe, snap=args.snap)
+                       threshold=args.threshold, top_k=args.top_k, min_length=args.min_length, dedupe=args.dedupe, snap=args.snap, extend=args.extend)
     except TplsdError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -226,6 +226,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
         cfg["decode"]["dedupe"] = args.dedupe
     if args.snap is not None:
         cfg["decode"]["snap"] = args.snap
+    if args.extend is not None:
+        cfg["decode"]["extend"] = args.extend
     threshold = args.threshold
     if args.calibrate:
         from .train.trainer import calibrate_threshold
@@ -239,7 +241,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if args.input_size:
         model.cfg.input_size = int(args.input_size)
     decode = {k: v for k, v in (("threshold", threshold), ("min_length", args.min_length), ("dedupe", args.dedupe),
-                                ("snap", args.snap)) if v is not None}
+                                ("snap", args.snap), ("extend", args.extend)) if v is not None}
     spec = export_onnx(model, args.output, family=args.family or f"tplsd-{cfg['model']['name']}", decode=decode,
                        dynamic=args.dynamic)
     print(f"wrote {args.output} ({Path(args.output).stat().st_size / 1e6:.1f} MB, input {spec['input_size']})",
@@ -286,6 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                 "better one, 0 = off (default: the spec's)")
     d.add_argument("--snap", type=float, metavar="S", help="move segments sideways onto the line map's ridge, at most S map "
                                               "pixels, 0 = off (default: the spec's)")
+    d.add_argument("--extend", type=float, metavar="T", help="grow segment ends along the line map's ridge while it "
+                                                             "stays above T, 0 = off (default: the spec's)")
     d.add_argument("--json", metavar="OUT.json", help="write [{filename, width, height, lines, scores}] "
                                                        "(the format tplsd eval reads; filename: the file's name)")
     d.add_argument("--draw", metavar="OUT_DIR", help="write an overlay OUT_DIR/<stem>.png per image")
@@ -343,6 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                 "--calibrate: drop segments lying on a better one (default 0 = off)")
     x.add_argument("--snap", type=float, help="default snap reach (map pixels) stored in the spec, also used by "
                                               "--calibrate: move segments onto the line map's ridge (default 0 = off)")
+    x.add_argument("--extend", type=float, help="default extend threshold stored in the spec, also used by --calibrate: "
+                                                "grow segment ends along the line map's ridge (default 0 = off)")
     x.add_argument("--family", help="model family name stored in the spec (default tplsd-<variant>)")
     x.add_argument("--dynamic", action="store_true", help="dynamic batch and input size in the graph "
                                                           "(the spec still names one input size)")

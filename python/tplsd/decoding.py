@@ -43,6 +43,7 @@ def decode(
     min_length: Optional[float] = None,
     dedupe: Optional[float] = None,
     snap: Optional[float] = None,
+    extend: Optional[float] = None,
     scale: Optional[Scale] = None,
     clip: Optional[bool] = None,
     canonical_order: Optional[bool] = None,
@@ -67,6 +68,10 @@ def decode(
     - ``snap`` move each segment sideways onto the line map's ridge, at most this many map pixels
       at either end (a weighted straight-line fit of the ridge along the segment's middle 70%;
       the length is kept). Needs ``line`` (0 = off; the packaged default model's spec: 3)
+    - ``extend`` then grow each end straight on while the line map's ridge continues ahead (its
+      highest value within 1.5 map pixels across the segment above ``extend``, and not at the edge
+      of that range), stopping 1.5 map pixels short of where it ends. Needs ``line`` (0 = off;
+      the packaged default model's spec: 0.5)
     - ``scale`` map-to-image scale, a number or ``(sx, sy)`` (1)
     - ``clip`` clip segments to ``[0, W*sx] x [0, H*sy]`` (True)
     - ``canonical_order`` start = left-most endpoint, the upper one if vertical (True)
@@ -79,7 +84,7 @@ def decode(
     ([[2.0, 8.0, 10.0, 8.0]], [0.75])
     """
     opts = _options(alpha=alpha, logits=logits, nms_kernel=nms_kernel, threshold=threshold, top_k=top_k,
-                    min_length=min_length, dedupe=dedupe, snap=snap, scale=scale, clip=clip, canonical_order=canonical_order)
+                    min_length=min_length, dedupe=dedupe, snap=snap, extend=extend, scale=scale, clip=clip, canonical_order=canonical_order)
     line = None if line is None else _f32(line, "line")
     return _core.decode(_f32(root, "root"), _f32(disp, "displacement"), line, spec, opts)
 

@@ -48,6 +48,12 @@ pub struct DecodeConfig {
     /// map's value there), and each end moves across the segment by the fit's value there; the
     /// extent along the segment does not change. Needs a line map. 0 disables it (TP-LSD, M-LSD).
     pub snap: f32,
+    /// When positive, grow each end of a segment (after `snap`) straight on while the line map's
+    /// ridge continues ahead of it: in steps of one map pixel, the highest line-map value across
+    /// the segment within 1.5 map pixels must exceed `extend` and lie inside that range, not at
+    /// its edge. The end stops at the last such step, less 1.5 map pixels (about the half-width
+    /// of the ridge of a line it meets). Needs a line map. 0 disables it (TP-LSD, M-LSD).
+    pub extend: f32,
     /// Map-to-image scale `[sx, sy]`: image coordinate = map coordinate * scale.
     pub scale: [f32; 2],
     /// Clip segments to the image `[0, W_map * sx] x [0, H_map * sy]`, keeping their direction.
@@ -75,6 +81,7 @@ impl DecodeConfig {
             min_length: 0.0,
             dedupe: 0.0,
             snap: 0.0,
+            extend: 0.0,
             scale: [1.0, 1.0],
             clip: true,
             canonical_order: true,
@@ -117,6 +124,9 @@ impl DecodeConfig {
         }
         if !(self.snap.is_finite() && self.snap >= 0.0) {
             return Err(Error::InvalidValue(format!("snap must be finite and >= 0, got {}", self.snap)));
+        }
+        if !(self.extend.is_finite() && self.extend >= 0.0) {
+            return Err(Error::InvalidValue(format!("extend must be finite and >= 0, got {}", self.extend)));
         }
         if !self.scale.iter().all(|s| s.is_finite() && *s > 0.0) {
             return Err(Error::InvalidValue(format!("scale must be finite and > 0, got {:?}", self.scale)));
@@ -478,13 +488,13 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
     let (bw, bh) = (w as f32 * cfg.scale[0], h as f32 * cfg.scale[1]);
     let (mut keys, row_major) = select(maps, cfg)?;
     sort_keys(&mut keys, row_major);
-    let snap_line = match (&maps.line, cfg.snap > 0.0) {
-        (_, false) => None,
-        (Some(l), true) => Some(l),
-        (None, true) => {
-            return Err(Error::InvalidValue(format!("snap = {} needs a line map; these maps have none", cfg.snap)));
+    if maps.line.is_none() {
+        for (name, v) in [("snap", cfg.snap), ("extend", cfg.extend)] {
+            if v > 0.0 {
+                return Err(Error::InvalidValue(format!("{name} = {v} needs a line map; these maps have none")));
+            }
         }
-    };
+    }
     let channels = [0, 1, 2, 3].map(|c| maps.disp.index_axis(Axis(0), c));
     let mut out = Vec::with_capacity(keys.len());
     let mut kept: Vec<Segment> = Vec::new(); // in map pixels, for `dedupe`
@@ -500,8 +510,13 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
         }
         let (x, y) = (col as f32, row as f32);
         let mut m = Segment::new(x + d[0], y + d[1], x + d[2], y + d[3], key_score(key)); // map pixels
-        if let Some(line) = snap_line {
-            m = snap(m, line, cfg.logits, cfg.snap);
+        if let Some(line) = &maps.line {
+            if cfg.snap > 0.0 {
+                m = snap(m, line, cfg.logits, cfg.snap);
+            }
+            if cfg.extend > 0.0 {
+                m = extend(m, line, cfg.logits, cfg.extend);
+            }
         }
         if cfg.dedupe > 0.0 {
             let covered =
@@ -608,6 +623,48 @@ fn snap(seg: Segment, line: &ArrayView2<f32>, logits: bool, reach: f32) -> Segme
         return seg;
     }
     let (p, q) = ((a + n * s0).as_vec2(), (b + n * s1).as_vec2());
+    Segment::new(p.x, p.y, q.x, q.y, seg.score)
+}
+
+/// How far across a segment [`extend`] looks for the ridge, and in what steps (map pixels).
+const EXTEND_REACH: f64 = 1.5;
+const EXTEND_STEP: f64 = 0.5;
+/// How far [`extend`] moves an end back from the last step on the ridge (map pixels).
+const EXTEND_BACKOFF: f64 = 1.5;
+
+/// `seg` (map pixels) with each end grown along the line map's ridge; see [`DecodeConfig::extend`].
+fn extend(seg: Segment, line: &ArrayView2<f32>, logits: bool, tau: f32) -> Segment {
+    let (a, b) = (seg.start.as_dvec2(), seg.end.as_dvec2());
+    let len = a.distance(b);
+    if len < 4.0 {
+        return seg;
+    }
+    let u = (b - a) / len;
+    let n = glam::DVec2::new(-u.y, u.x);
+    let (h, w) = line.dim();
+    let (xmax, ymax) = ((w - 1) as f64, (h - 1) as f64);
+    let last = (2.0 * EXTEND_REACH / EXTEND_STEP).round() as usize; // offsets 0..=last
+    let on_ridge = |q: glam::DVec2| {
+        if !(q.x >= 0.0 && q.y >= 0.0 && q.x <= xmax && q.y <= ymax) {
+            return false;
+        }
+        let (mut jm, mut vm) = (0, f64::NEG_INFINITY);
+        for j in 0..=last {
+            let v = bilinear(line, q + n * (-EXTEND_REACH + j as f64 * EXTEND_STEP), logits);
+            if v > vm {
+                (jm, vm) = (j, v);
+            }
+        }
+        vm > tau as f64 && jm > 0 && jm < last
+    };
+    let grow = |e: glam::DVec2, dir: glam::DVec2| {
+        let mut k = 0usize;
+        while on_ridge(e + dir * (k + 1) as f64) {
+            k += 1;
+        }
+        e + dir * (k as f64 - EXTEND_BACKOFF).max(0.0)
+    };
+    let (p, q) = (grow(a, -u).as_vec2(), grow(b, u).as_vec2());
     Segment::new(p.x, p.y, q.x, q.y, seg.score)
 }
 
@@ -803,5 +860,32 @@ mod tests {
         let none = Maps::new(root.view(), disp.view(), None).unwrap();
         let e = decode(&none, &DecodeConfig { snap: 3.0, ..DecodeConfig::tplsd() }).unwrap_err();
         assert!(e.to_string().contains("needs a line map"), "{e}");
+    }
+
+    #[test]
+    fn extend_grows_a_segment_along_its_line_and_stops_short_of_a_corner() {
+        let (h, w) = (64, 96);
+        let mut line = Array2::<f32>::zeros((h, w));
+        for x in 10..81 {
+            line[[29, x]] = 0.6;
+            line[[30, x]] = 1.0;
+            line[[31, x]] = 0.6;
+        }
+        for y in 10..50 {
+            line[[y, 79]] = 0.6;
+            line[[y, 80]] = 1.0;
+            line[[y, 81]] = 0.6;
+        }
+        let mut root = Array2::<f32>::zeros((h, w));
+        root[[30, 40]] = 0.9;
+        let mut disp = Array3::<f32>::zeros((4, h, w));
+        disp[[0, 30, 40]] = -10.0;
+        disp[[2, 30, 40]] = 10.0;
+        let maps = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
+        let at = |extend: f32| decode(&maps, &DecodeConfig { extend, ..DecodeConfig::tplsd() }).unwrap()[0].to_array();
+        assert_eq!(at(0.0), [30.0, 30.0, 50.0, 30.0]);
+        // to the line's end at x = 10, and to x = 78 before the crossing ridge, each less 1.5
+        assert_eq!(at(0.5), [11.5, 30.0, 76.5, 30.0]);
+        assert_eq!(at(1.0), at(0.0));
     }
 }

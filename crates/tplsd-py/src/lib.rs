@@ -67,6 +67,7 @@ fn decode_config(
                 "min_length" => c.min_length = v.extract()?,
                 "dedupe" => c.dedupe = v.extract()?,
                 "snap" => c.snap = v.extract()?,
+                "extend" => c.extend = v.extract()?,
                 "scale" => {
                     c.scale = match v.extract::<f32>() {
                         Ok(s) => [s, s],

@@ -66,8 +66,8 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
     "run": {"seed": 0, "workers": 2, "threads": 0, "amp": True, "log_every": 20, "checkpoint_every": 200,
             "val_every": 10, "device": "auto", "max_steps": 0},  # max_steps: stop (resumably) after N steps
     # validation decoding; dedupe > 0 (map pixels) for models trained with targets.along_radius > 0;
-    # snap > 0 (map pixels) moves segments onto the line map's ridge (tplsd.decode)
-    "decode": {"threshold": 0.01, "alpha": 0.5, "dedupe": 0.0, "snap": 0.0},
+    # snap > 0 (map pixels) and extend > 0 move and grow segments along the line map's ridge (tplsd.decode)
+    "decode": {"threshold": 0.01, "alpha": 0.5, "dedupe": 0.0, "snap": 0.0, "extend": 0.0},
 }
 
 
@@ -207,7 +207,8 @@ def validate(model, dataset, device, cfg, batch_size: int = 8, progress: bool = 
             scale = size / maps[0].shape[-1]
             dec = decode_batch(maps[0][:, 0], maps[1], maps[2][:, 0], spec="tplsd", scale=scale,
                                threshold=float(cfg["decode"]["threshold"]), alpha=float(cfg["decode"]["alpha"]),
-                               dedupe=float(cfg["decode"]["dedupe"]), snap=float(cfg["decode"].get("snap", 0.0)))
+                               dedupe=float(cfg["decode"]["dedupe"]), snap=float(cfg["decode"].get("snap", 0.0)),
+                               extend=float(cfg["decode"].get("extend", 0.0)))
             preds, gts = [], []
             for (lines, scores), gt in zip(dec, batch["lines"]):
                 name = f"{k:06d}"

@@ -97,14 +97,17 @@ pub struct ModelSpec {
 
 impl ModelSpec {
     /// Checks decoder settings for this model: their ranges, and that what they need exists
-    /// (`snap` needs a line output).
+    /// (`snap` and `extend` need a line output).
     pub fn check_decode(&self, cfg: &DecodeConfig) -> Result<()> {
         cfg.validate()?;
-        if cfg.snap > 0.0 && self.line_output.is_none() {
-            return Err(Error::InvalidValue(format!(
-                "snap = {} needs a line map, and this model's spec names no line output",
-                cfg.snap
-            )));
+        if self.line_output.is_none() {
+            for (name, v) in [("snap", cfg.snap), ("extend", cfg.extend)] {
+                if v > 0.0 {
+                    return Err(Error::InvalidValue(format!(
+                        "{name} = {v} needs a line map, and this model's spec names no line output"
+                    )));
+                }
+            }
         }
         Ok(())
     }
