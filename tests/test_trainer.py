@@ -349,15 +349,19 @@ def test_cli_train_and_export(tmp_path, capsys):
         o = model(torch.from_numpy(det.preprocess(img)))
     r = det.run(img)
     assert max(float(np.abs(o[k].numpy() - r[k]).max()) for k in ("root", "disp", "line")) < 1e-4
-    assert main(["export", str(out / "last.pt"), str(tmp_path / "c.onnx"), "--calibrate", "--dedupe", "1.5"]) == 0
+    assert main(["export", str(out / "last.pt"), str(tmp_path / "c.onnx"), "--calibrate", "--dedupe", "1.5",
+                 "--snap", "3", "--extend", "0.5"]) == 0
     d = tplsd.Detector(tmp_path / "c.onnx").spec["decode"]
-    assert 0 < d["threshold"] < 1 and d["dedupe"] == 1.5 and "calibrated threshold" in capsys.readouterr().err
-    # A checkpoint written before the targets and decode.dedupe settings existed still loads.
+    assert 0 < d["threshold"] < 1 and "calibrated threshold" in capsys.readouterr().err
+    assert (d["dedupe"], d["snap"], d["extend"]) == (1.5, 3.0, 0.5)
+    # A checkpoint written before the targets and decode.dedupe, snap and extend settings existed still loads.
     ck = torch.load(out / "last.pt", weights_only=False)
-    del ck["config"]["targets"], ck["config"]["decode"]["dedupe"]
+    del ck["config"]["targets"], ck["config"]["decode"]["dedupe"], ck["config"]["decode"]["snap"]
+    del ck["config"]["decode"]["extend"]
     torch.save(ck, tmp_path / "old.pt")
     _, cfg = load_checkpoint(tmp_path / "old.pt")
-    assert cfg["targets"] == DEFAULTS["targets"] and cfg["decode"]["dedupe"] == 0.0
+    assert cfg["targets"] == DEFAULTS["targets"]
+    assert (cfg["decode"]["dedupe"], cfg["decode"]["snap"], cfg["decode"]["extend"]) == (0.0, 0.0, 0.0)
     # errors name the problem
     assert main(["train", "--config", "nope"]) == 2
     assert "neither a file nor a bundled config" in capsys.readouterr().err
