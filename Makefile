@@ -39,7 +39,7 @@ bench:
 	$(PYTHON) benches/bench_decode.py
 	$(PYTHON) benches/bench_metrics.py
 
-# Retrain and re-export the shipped default model (MODEL_CARD.md), in six stages: about 7 hours
+# Retrain and re-export the shipped default model (MODEL_CARD.md), in seven stages: about 8 hours
 # on 2 CPU cores. Stage 5 starts from stage 4 as exported (its batch norms folded and frozen), as
 # the shipped model did. The MALLOC_ settings keep glibc from returning and re-faulting the large
 # buffers of every step (measured here: 2.7 s per step instead of 3.3-3.6).
@@ -53,5 +53,6 @@ default-model:
 		--family tplsd-default --calibrate
 	$(MALLOC) tplsd train --config default-whole --out runs/default-whole --resume auto
 	$(MALLOC) tplsd train --config default-whole2 --out runs/default-whole2 --resume auto
-	tplsd export runs/default-whole2/last.pt python/tplsd/models/default.onnx --input-size 320 \
-		--family tplsd-default --calibrate
+	$(MALLOC) tplsd train --config default-whole3 --out runs/default-whole3 --resume auto
+	tplsd export runs/default-whole3/last.pt python/tplsd/models/default.onnx --input-size 320 \
+		--family tplsd-default --calibrate --snap 3 --extend 0.5 --dedupe 1.5
