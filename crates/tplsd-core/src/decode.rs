@@ -105,6 +105,11 @@ impl DecodeConfig {
         }
     }
 
+    /// The first setting that is on and needs a line map (`snap`, `extend`), with its value.
+    pub fn needs_line_map(&self) -> Option<(&'static str, f32)> {
+        [("snap", self.snap), ("extend", self.extend)].into_iter().find(|&(_, v)| v > 0.0)
+    }
+
     /// Checks every field's range.
     pub fn validate(&self) -> Result<()> {
         if self.nms_kernel == 0 || self.nms_kernel.is_multiple_of(2) {
@@ -488,12 +493,8 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
     let (bw, bh) = (w as f32 * cfg.scale[0], h as f32 * cfg.scale[1]);
     let (mut keys, row_major) = select(maps, cfg)?;
     sort_keys(&mut keys, row_major);
-    if maps.line.is_none() {
-        for (name, v) in [("snap", cfg.snap), ("extend", cfg.extend)] {
-            if v > 0.0 {
-                return Err(Error::InvalidValue(format!("{name} = {v} needs a line map; these maps have none")));
-            }
-        }
+    if let (None, Some((name, v))) = (&maps.line, cfg.needs_line_map()) {
+        return Err(Error::InvalidValue(format!("{name} = {v} needs a line map; these maps have none")));
     }
     let channels = [0, 1, 2, 3].map(|c| maps.disp.index_axis(Axis(0), c));
     let mut out = Vec::with_capacity(keys.len());
@@ -563,6 +564,27 @@ fn bilinear(line: &ArrayView2<f32>, p: glam::DVec2, logits: bool) -> f64 {
     v
 }
 
+/// The line map's highest value across a segment at `p` (unit normal `n`), over the offsets
+/// `-reach + j * step` for `j` in `0..=last`: `(j, value)`, the first one on ties.
+fn peak_across(
+    line: &ArrayView2<f32>,
+    p: glam::DVec2,
+    n: glam::DVec2,
+    reach: f64,
+    step: f64,
+    last: usize,
+    logits: bool,
+) -> (usize, f64) {
+    let (mut jm, mut vm) = (0, f64::NEG_INFINITY);
+    for j in 0..=last {
+        let v = bilinear(line, p + n * (-reach + j as f64 * step), logits);
+        if v > vm {
+            (jm, vm) = (j, v);
+        }
+    }
+    (jm, vm)
+}
+
 /// `seg` (map pixels) moved sideways onto the line map's ridge; see [`DecodeConfig::snap`].
 /// Unchanged when the segment is shorter than 4 map pixels, when fewer than 3 of its sample
 /// points see a ridge inside the reach (a maximum that is not at either end of the offsets), or
@@ -579,28 +601,19 @@ fn snap(seg: Segment, line: &ArrayView2<f32>, logits: bool, reach: f32) -> Segme
     let n = glam::DVec2::new(-u.y, u.x);
     let k = ((len / 2.0).floor() as usize).max(6);
     let (t0, t1) = (SNAP_MARGIN * len, (1.0 - SNAP_MARGIN) * len);
-    let mut v = vec![0.0; last + 1];
     // Weighted least squares of offset = c0 + c1 t: sums of w, w t, w t^2, w o, w t o (w = value^2).
     let (mut sw, mut st, mut stt, mut so, mut sto, mut count) = (0.0, 0.0, 0.0, 0.0, 0.0, 0);
     for i in 0..k {
         let t = t0 + i as f64 * (t1 - t0) / (k - 1) as f64;
         let p = a + u * t;
-        for (j, vj) in v.iter_mut().enumerate() {
-            *vj = bilinear(line, p + n * (-reach + j as f64 * SNAP_STEP), logits);
-        }
-        let mut jm = 0;
-        for j in 1..=last {
-            if v[j] > v[jm] {
-                jm = j;
-            }
-        }
+        let (jm, vm) = peak_across(line, p, n, reach, SNAP_STEP, last, logits);
         if jm == 0 || jm == last {
             continue; // the map rises toward the edge of the reach: no ridge within it
         }
         // Sub-pixel peak: a parabola through the values one map pixel either side of it.
         let om = -reach + jm as f64 * SNAP_STEP;
         let c = p + n * om;
-        let (y0, y1, y2) = (bilinear(line, c - n, logits), v[jm], bilinear(line, c + n, logits));
+        let (y0, y1, y2) = (bilinear(line, c - n, logits), vm, bilinear(line, c + n, logits));
         let den = y0 - 2.0 * y1 + y2;
         let frac = if den.abs() > 1e-12 { (0.5 * (y0 - y2) / den).clamp(-0.5, 0.5) } else { 0.0 };
         let o = om + frac;
@@ -648,13 +661,7 @@ fn extend(seg: Segment, line: &ArrayView2<f32>, logits: bool, tau: f32) -> Segme
         if !(q.x >= 0.0 && q.y >= 0.0 && q.x <= xmax && q.y <= ymax) {
             return false;
         }
-        let (mut jm, mut vm) = (0, f64::NEG_INFINITY);
-        for j in 0..=last {
-            let v = bilinear(line, q + n * (-EXTEND_REACH + j as f64 * EXTEND_STEP), logits);
-            if v > vm {
-                (jm, vm) = (j, v);
-            }
-        }
+        let (jm, vm) = peak_across(line, q, n, EXTEND_REACH, EXTEND_STEP, last, logits);
         vm > tau as f64 && jm > 0 && jm < last
     };
     let grow = |e: glam::DVec2, dir: glam::DVec2| {

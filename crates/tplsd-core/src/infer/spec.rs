@@ -100,16 +100,12 @@ impl ModelSpec {
     /// (`snap` and `extend` need a line output).
     pub fn check_decode(&self, cfg: &DecodeConfig) -> Result<()> {
         cfg.validate()?;
-        if self.line_output.is_none() {
-            for (name, v) in [("snap", cfg.snap), ("extend", cfg.extend)] {
-                if v > 0.0 {
-                    return Err(Error::InvalidValue(format!(
-                        "{name} = {v} needs a line map, and this model's spec names no line output"
-                    )));
-                }
-            }
+        match (&self.line_output, cfg.needs_line_map()) {
+            (None, Some((name, v))) => Err(Error::InvalidValue(format!(
+                "{name} = {v} needs a line map, and this model's spec names no line output"
+            ))),
+            _ => Ok(()),
         }
-        Ok(())
     }
 
     /// TP-LSD as published: BGR, NCHW, lighting normalisation, bilinear resize, outputs
