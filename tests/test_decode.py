@@ -181,21 +181,31 @@ def _smooth_line_map(rng, h, w, passes=3):
     return ((a - a.min()) / (a.max() - a.min() + 1e-12)).astype(np.float32)
 
 
+def _ridged_maps(rng, h, w, passes, logits=False):
+    """Random root and displacement maps with a line map that has ridges (as logits if asked)."""
+    root = rng.random((h, w)).astype(np.float32)
+    line = _smooth_line_map(rng, h, w, passes=passes)
+    disp = rng.normal(0, 8, (4, h, w)).astype(np.float32)
+    return (root * 8 - 4, line * 8 - 4, disp) if logits else (root, line, disp)
+
+
+def _rust_and_reference(root, disp, line, cfg):
+    """``(lines, scores)`` from the Rust decoder and from the reference, threshold 0, with ``cfg``
+    (the reference has no ``dedupe``)."""
+    kw = _ref_kwargs(cfg)
+    kw["threshold"] = 0.0
+    ref = ref_decode(root, disp, line, snap_reach=cfg.get("snap", 0.0), extend_tau=cfg.get("extend", 0.0), **kw)
+    return tplsd.decode(root, disp, line, threshold=0.0, **cfg), ref
+
+
 @pytest.mark.parametrize("cfg", [dict(snap=3.0), dict(snap=1.0, scale=(2.0, 1.5)), dict(snap=2.0, logits=True),
                                  dict(snap=3.0, clip=False, canonical_order=False)])
 @pytest.mark.parametrize("seed", range(4))
 def test_snap_equals_reference_on_random_maps(cfg, seed):
     rng = np.random.default_rng(100 + seed)
     h, w = [(64, 64), (40, 90), (96, 48), (24, 60)][seed]
-    root = rng.random((h, w)).astype(np.float32)
-    line = _smooth_line_map(rng, h, w, passes=seed % 3 + 1)
-    disp = rng.normal(0, 8, (4, h, w)).astype(np.float32)
-    if cfg.get("logits"):
-        root, line = root * 8 - 4, line * 8 - 4
-    got, scores = tplsd.decode(root, disp, line, threshold=0.0, **cfg)
-    kw = _ref_kwargs(cfg)
-    kw["threshold"] = 0.0
-    ref, ref_scores = ref_decode(root, disp, line, snap_reach=cfg["snap"], **kw)
+    root, line, disp = _ridged_maps(rng, h, w, seed % 3 + 1, cfg.get("logits", False))
+    (got, scores), (ref, ref_scores) = _rust_and_reference(root, disp, line, cfg)
     plain, _ = tplsd.decode(root, disp, line, threshold=0.0, **{k: v for k, v in cfg.items() if k != "snap"})
     assert got.shape == ref.shape == plain.shape and len(got) > 20
     # float64 inside both (equal here to the last bit without logits, where the sigmoids may differ)
@@ -251,15 +261,8 @@ def test_snap_needs_a_line_map_and_a_valid_reach():
 def test_extend_equals_reference_on_random_maps(cfg, seed):
     rng = np.random.default_rng(200 + seed)
     h, w = [(64, 64), (40, 90), (24, 60)][seed]
-    root = rng.random((h, w)).astype(np.float32)
-    line = _smooth_line_map(rng, h, w, passes=seed + 1)
-    disp = rng.normal(0, 8, (4, h, w)).astype(np.float32)
-    if cfg.get("logits"):
-        root, line = root * 8 - 4, line * 8 - 4
-    got, scores = tplsd.decode(root, disp, line, threshold=0.0, **cfg)
-    kw = _ref_kwargs(cfg)
-    kw["threshold"] = 0.0
-    ref, ref_scores = ref_decode(root, disp, line, snap_reach=cfg.get("snap", 0.0), extend_tau=cfg["extend"], **kw)
+    root, line, disp = _ridged_maps(rng, h, w, seed + 1, cfg.get("logits", False))
+    (got, scores), (ref, ref_scores) = _rust_and_reference(root, disp, line, cfg)
     if cfg.get("dedupe"):  # the reference has no dedupe: compare with it off, then check dedupe keeps a subset
         all_, _ = tplsd.decode(root, disp, line, threshold=0.0, **{k: v for k, v in cfg.items() if k != "dedupe"})
         np.testing.assert_allclose(all_, ref, atol=1e-4, rtol=0)
