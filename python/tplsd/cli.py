@@ -65,7 +65,8 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         return 2
     try:
         det = Detector(model, args.spec, provider=args.provider, threads=args.threads,
-                       threshold=args.threshold, top_k=args.top_k, min_length=args.min_length, dedupe=args.dedupe, snap=args.snap, extend=args.extend)
+                       threshold=args.threshold, top_k=args.top_k, min_length=args.min_length, dedupe=args.dedupe,
+                       snap=args.snap, extend=args.extend)
     except TplsdError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -221,13 +222,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"tplsd export: {e}", file=sys.stderr)
         return 2
-    # calibrate with the decoding the spec will hold
-    if args.dedupe is not None:
-        cfg["decode"]["dedupe"] = args.dedupe
-    if args.snap is not None:
-        cfg["decode"]["snap"] = args.snap
-    if args.extend is not None:
-        cfg["decode"]["extend"] = args.extend
+    refine = {k: getattr(args, k) for k in ("dedupe", "snap", "extend") if getattr(args, k) is not None}
+    cfg["decode"].update(refine)  # calibrate with the decoding the spec will hold
     threshold = args.threshold
     if args.calibrate:
         from .train.trainer import calibrate_threshold
@@ -240,8 +236,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
         print(f"calibrated threshold {threshold:.4f} (best sF10 on the validation set)", file=sys.stderr)
     if args.input_size:
         model.cfg.input_size = int(args.input_size)
-    decode = {k: v for k, v in (("threshold", threshold), ("min_length", args.min_length), ("dedupe", args.dedupe),
-                                ("snap", args.snap), ("extend", args.extend)) if v is not None}
+    decode = {k: v for k, v in (("threshold", threshold), ("min_length", args.min_length)) if v is not None}
+    decode.update(refine)
     spec = export_onnx(model, args.output, family=args.family or f"tplsd-{cfg['model']['name']}", decode=decode,
                        dynamic=args.dynamic)
     print(f"wrote {args.output} ({Path(args.output).stat().st_size / 1e6:.1f} MB, input {spec['input_size']})",
@@ -284,10 +280,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--top-k", type=int, help="keep at most K segments per image (default: the spec's)")
     d.add_argument("--min-length", type=float, help="drop segments not longer than this, in map pixels "
                                                     "(default: the spec's)")
-    d.add_argument("--dedupe", type=float, metavar="D", help="drop segments whose endpoints both lie within D map pixels of a "
-                                                "better one, 0 = off (default: the spec's)")
-    d.add_argument("--snap", type=float, metavar="S", help="move segments sideways onto the line map's ridge, at most S map "
-                                              "pixels, 0 = off (default: the spec's)")
+    d.add_argument("--dedupe", type=float, metavar="D", help="drop segments whose endpoints both lie within D map "
+                                                             "pixels of a better one, 0 = off (default: the spec's)")
+    d.add_argument("--snap", type=float, metavar="S", help="move segments sideways onto the line map's ridge, at "
+                                                           "most S map pixels, 0 = off (default: the spec's)")
     d.add_argument("--extend", type=float, metavar="T", help="grow segment ends along the line map's ridge while it "
                                                              "stays above T, 0 = off (default: the spec's)")
     d.add_argument("--json", metavar="OUT.json", help="write [{filename, width, height, lines, scores}] "

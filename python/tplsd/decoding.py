@@ -84,7 +84,8 @@ def decode(
     ([[2.0, 8.0, 10.0, 8.0]], [0.75])
     """
     opts = _options(alpha=alpha, logits=logits, nms_kernel=nms_kernel, threshold=threshold, top_k=top_k,
-                    min_length=min_length, dedupe=dedupe, snap=snap, extend=extend, scale=scale, clip=clip, canonical_order=canonical_order)
+                    min_length=min_length, dedupe=dedupe, snap=snap, extend=extend, scale=scale, clip=clip,
+                    canonical_order=canonical_order)
     line = None if line is None else _f32(line, "line")
     return _core.decode(_f32(root, "root"), _f32(disp, "displacement"), line, spec, opts)
 

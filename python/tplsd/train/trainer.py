@@ -207,8 +207,8 @@ def validate(model, dataset, device, cfg, batch_size: int = 8, progress: bool = 
             scale = size / maps[0].shape[-1]
             dec = decode_batch(maps[0][:, 0], maps[1], maps[2][:, 0], spec="tplsd", scale=scale,
                                threshold=float(cfg["decode"]["threshold"]), alpha=float(cfg["decode"]["alpha"]),
-                               dedupe=float(cfg["decode"]["dedupe"]), snap=float(cfg["decode"].get("snap", 0.0)),
-                               extend=float(cfg["decode"].get("extend", 0.0)))
+                               dedupe=float(cfg["decode"]["dedupe"]), snap=float(cfg["decode"]["snap"]),
+                               extend=float(cfg["decode"]["extend"]))
             preds, gts = [], []
             for (lines, scores), gt in zip(dec, batch["lines"]):
                 name = f"{k:06d}"
