@@ -108,6 +108,19 @@ def snap(seg, line, reach, step=0.25, margin=0.15):
     return [np.float32(v) for v in (*(a + n * s0), *(b + n * s1))]
 
 
+def on_ridge(line, q, n, tau, reach, step):
+    """Whether point q (inside the map) is on a ridge along the direction of normal n: the highest
+    bilinear line-map value across (offsets -reach..reach in steps of `step`) exceeds tau and is not
+    at either end of the offsets."""
+    h, w = line.shape
+    if not (0 <= q[0] <= w - 1 and 0 <= q[1] <= h - 1):
+        return False
+    last = int(round(2 * reach / step))
+    v = [bilinear(line, *(q + n * (-reach + j * step))) for j in range(last + 1)]
+    jm = int(np.argmax(v))
+    return v[jm] > tau and 0 < jm < last
+
+
 def extend(seg, line, tau, reach=1.5, step=0.5, backoff=1.5):
     """Segment [x1, y1, x2, y2] (map pixels, float32) with each end grown straight on, one map
     pixel at a time, while at the next point (inside the map) the highest bilinear line-map value
@@ -119,27 +132,35 @@ def extend(seg, line, tau, reach=1.5, step=0.5, backoff=1.5):
         return seg
     u = (b - a) / L
     n = np.array([-u[1], u[0]])
-    h, w = line.shape
-    last = int(round(2 * reach / step))
-
-    def on_ridge(q):
-        if not (0 <= q[0] <= w - 1 and 0 <= q[1] <= h - 1):
-            return False
-        v = [bilinear(line, *(q + n * (-reach + j * step))) for j in range(last + 1)]
-        jm = int(np.argmax(v))
-        return v[jm] > tau and 0 < jm < last
-
     ends = []
     for e, d in ((a, -u), (b, u)):
         k = 0
-        while on_ridge(e + d * (k + 1)):
+        while on_ridge(line, e + d * (k + 1), n, tau, reach, step):
             k += 1
         ends.append(e + d * max(k - backoff, 0.0))
     return [np.float32(v) for v in (*ends[0], *ends[1])]
 
 
+def trim(seg, line, tau, reach=1.5, step=0.5):
+    """Segment [x1, y1, x2, y2] (map pixels, float32) with each end pulled back onto the ridge:
+    at k = 0, 1, ..., floor(L / 3) map pixels inward from the end, the first point that passes
+    `extend`'s ridge test with tau gives the new end, one map pixel before it (k - 1, not less than
+    0); no such point leaves the end."""
+    a, b = np.array(seg[:2], np.float64), np.array(seg[2:], np.float64)
+    L = float(np.hypot(*(b - a)))
+    if L < 4:
+        return seg
+    u = (b - a) / L
+    n = np.array([-u[1], u[0]])
+    ends = []
+    for e, d in ((a, u), (b, -u)):
+        hit = next((k for k in range(int(math.floor(L / 3)) + 1) if on_ridge(line, e + d * k, n, tau, reach, step)), None)
+        ends.append(e if hit is None else e + d * max(hit - 1, 0))
+    return [np.float32(v) for v in (*ends[0], *ends[1])]
+
+
 def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold=0.25, top_k=None,
-           min_length=0.0, snap_reach=0.0, extend_tau=0.0, scale=(1.0, 1.0), clip=True, canonical=True, nms=nms_keep):
+           min_length=0.0, snap_reach=0.0, extend_tau=0.0, trim_tau=0.0, scale=(1.0, 1.0), clip=True, canonical=True, nms=nms_keep):
     """TP-LSD / M-LSD decoding, step by step."""
     root = root.astype(np.float32)
     f = sigmoid if logits else (lambda a: a.astype(np.float32))
@@ -167,6 +188,8 @@ def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold
             m = snap(m, f(line), snap_reach)
         if extend_tau > 0:
             m = extend(m, f(line), extend_tau)
+        if trim_tau > 0:
+            m = trim(m, f(line), trim_tau)
         seg = [m[0] * sx, m[1] * sy, m[2] * sx, m[3] * sy]
         if clip:
             seg = clip_segment(*seg, np.float32(w) * sx, np.float32(h) * sy) or seg

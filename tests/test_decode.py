@@ -194,7 +194,8 @@ def _rust_and_reference(root, disp, line, cfg):
     (the reference has no ``dedupe``)."""
     kw = _ref_kwargs(cfg)
     kw["threshold"] = 0.0
-    ref = ref_decode(root, disp, line, snap_reach=cfg.get("snap", 0.0), extend_tau=cfg.get("extend", 0.0), **kw)
+    ref = ref_decode(root, disp, line, snap_reach=cfg.get("snap", 0.0), extend_tau=cfg.get("extend", 0.0),
+                     trim_tau=cfg.get("trim", 0.0), **kw)
     return tplsd.decode(root, disp, line, threshold=0.0, **cfg), ref
 
 
@@ -304,3 +305,53 @@ def test_extend_needs_a_line_map_and_a_valid_threshold():
     for bad in (-1.0, float("nan")):
         with pytest.raises(tplsd.InvalidValueError, match="extend must be finite and >= 0"):
             tplsd.decode(root, disp, np.zeros((8, 8), np.float32), extend=bad)
+
+
+@pytest.mark.parametrize("cfg", [dict(trim=0.5), dict(trim=0.3, snap=3.0, extend=0.5, scale=(2.0, 1.5)),
+                                 dict(trim=0.6, logits=True), dict(trim=0.5, extend=0.5, clip=False)])
+@pytest.mark.parametrize("seed", range(3))
+def test_trim_equals_reference_on_random_maps(cfg, seed):
+    rng = np.random.default_rng(300 + seed)
+    h, w = [(64, 64), (40, 90), (24, 60)][seed]
+    root, line, disp = _ridged_maps(rng, h, w, seed + 1, cfg.get("logits", False))
+    (got, scores), (ref, ref_scores) = _rust_and_reference(root, disp, line, cfg)
+    assert got.shape == ref.shape and len(got) > 20
+    np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0)
+    np.testing.assert_array_max_ulp(scores, ref_scores, maxulp=2)
+    untrimmed, _ = tplsd.decode(root, disp, line, threshold=0.0, **{k: v for k, v in cfg.items() if k != "trim"})
+    length = lambda a: np.hypot(a[:, 2] - a[:, 0], a[:, 3] - a[:, 1])
+    shorter = length(got) < length(untrimmed) - 1e-3
+    assert shorter.sum() >= 3, "trim should shorten some segments on maps with ridges"
+    # it only ever shortens, by at most two thirds of a segment (a third at each end)
+    assert (length(got) <= length(untrimmed) + 1e-3).all()
+    if not cfg.get("clip", True):
+        assert (length(got) >= length(untrimmed) / 3 - 1e-3).all()
+
+
+def test_trim_pulls_back_ends_past_the_line_and_leaves_ends_on_it():
+    h, w = 64, 96
+    line = np.zeros((h, w), np.float32)
+    line[29:32, 20:61] = [0.6], [1.0], [0.6]  # a line from x = 20 to 60 at y = 30
+    root = np.zeros((h, w), np.float32)
+    root[30, 40] = 0.9
+    disp = np.zeros((4, h, w), np.float32)
+    disp[:, 30, 40] = [-30, 0, 30, 0]  # decodes to (10, 30) - (70, 30): 10 px past either end
+    assert tplsd.decode(root, disp, line, trim=0.5)[0].tolist() == [[19.0, 30.0, 61.0, 30.0]]
+    # nowhere above the threshold: unchanged
+    assert tplsd.decode(root, disp, line, trim=1.0)[0].tolist() == [[10.0, 30.0, 70.0, 30.0]]
+    # an end more than a third of the length (20 px) off the line stays
+    line[:, 20:35] = 0
+    assert tplsd.decode(root, disp, line, trim=0.5)[0].tolist() == [[10.0, 30.0, 61.0, 30.0]]
+    # a segment lying on its line keeps its ends
+    line[29:32, :] = [0.6], [1.0], [0.6]
+    assert tplsd.decode(root, disp, line, trim=0.5)[0].tolist() == [[10.0, 30.0, 70.0, 30.0]]
+
+
+def test_trim_needs_a_line_map_and_a_valid_threshold():
+    root = np.zeros((8, 8), np.float32)
+    disp = np.zeros((4, 8, 8), np.float32)
+    with pytest.raises(tplsd.InvalidValueError, match="trim = 0.5 needs a line map"):
+        tplsd.decode(root, disp, trim=0.5)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(tplsd.InvalidValueError, match="trim must be finite and >= 0"):
+            tplsd.decode(root, disp, np.zeros((8, 8), np.float32), trim=bad)

@@ -79,8 +79,8 @@ def test_cli_detect_refuses_inputs_whose_outputs_would_collide(tmp_path, capsys)
     assert capsys.readouterr().out.count("segments") == 2
 
 
-def test_snap_and_extend_on_the_default_models_maps_equal_the_reference(shared):
-    """Rust's snap and extend against the plain reference on real maps: the packaged model's
+def test_snap_extend_and_trim_on_the_default_models_maps_equal_the_reference(shared):
+    """Rust's snap, extend and trim against the plain reference on real maps: the packaged model's
     outputs on the example scene and on two real Wireframe images."""
     import numpy as np
     from reference import decode as ref_decode
@@ -91,11 +91,12 @@ def test_snap_and_extend_on_the_default_models_maps_equal_the_reference(shared):
     for path in images:
         o = det.run(path)
         root, disp, line = o["root"][0, 0], o["disp"][0], o["line"][0, 0]
-        plain, _ = tplsd.decode(root, disp, line, threshold=0.01, snap=0.0, extend=0.0)
-        for snap, extend in ((3.0, 0.0), (3.0, 0.5)):
-            got, scores = tplsd.decode(root, disp, line, threshold=0.01, snap=snap, extend=extend)
-            ref, ref_scores = ref_decode(root, disp, line, threshold=0.01, snap_reach=snap, extend_tau=extend)
+        plain, _ = tplsd.decode(root, disp, line, threshold=0.01, snap=0.0, extend=0.0, trim=0.0)
+        for snap, extend, trim in ((3.0, 0.0, 0.0), (3.0, 0.5, 0.0), (3.0, 0.5, 0.5)):
+            got, scores = tplsd.decode(root, disp, line, threshold=0.01, snap=snap, extend=extend, trim=trim)
+            ref, ref_scores = ref_decode(root, disp, line, threshold=0.01, snap_reach=snap, extend_tau=extend,
+                                         trim_tau=trim)
             np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0, err_msg=str(path))
             np.testing.assert_array_equal(scores, ref_scores)
             changed = np.abs(got - plain).max(1) > 1e-3
-            assert changed.mean() > 0.3, (path, snap, extend, changed.mean())
+            assert changed.mean() > 0.3, (path, snap, extend, trim, changed.mean())

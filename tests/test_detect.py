@@ -94,6 +94,8 @@ def test_detect_function_and_options(mlsd_dir, wireframe):
         tplsd.Detector(model, spec="mlsd", snap=3.0)
     with pytest.raises(tplsd.InvalidValueError, match="extend = 0.5 needs a line map"):
         tplsd.Detector(model, spec="mlsd", extend=0.5)
+    with pytest.raises(tplsd.InvalidValueError, match="trim = 0.5 needs a line map"):
+        tplsd.Detector(model, spec="mlsd", trim=0.5)
     with pytest.raises(tplsd.InvalidValueError, match='unknown decoder option "treshold"'):
         tplsd.Detector(model, spec="mlsd", treshold=0.5)
 

@@ -66,7 +66,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     try:
         det = Detector(model, args.spec, provider=args.provider, threads=args.threads,
                        threshold=args.threshold, top_k=args.top_k, min_length=args.min_length, dedupe=args.dedupe,
-                       snap=args.snap, extend=args.extend)
+                       snap=args.snap, extend=args.extend, trim=args.trim)
     except TplsdError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -222,7 +222,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"tplsd export: {e}", file=sys.stderr)
         return 2
-    refine = {k: getattr(args, k) for k in ("dedupe", "snap", "extend") if getattr(args, k) is not None}
+    refine = {k: getattr(args, k) for k in ("dedupe", "snap", "extend", "trim") if getattr(args, k) is not None}
     cfg["decode"].update(refine)  # calibrate with the decoding the spec will hold
     threshold = args.threshold
     if args.calibrate:
@@ -286,6 +286,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                            "most S map pixels, 0 = off (default: the spec's)")
     d.add_argument("--extend", type=float, metavar="T", help="grow segment ends along the line map's ridge while it "
                                                              "stays above T, 0 = off (default: the spec's)")
+    d.add_argument("--trim", type=float, metavar="T", help="pull back segment ends that run past the line map's "
+                                                           "ridge (above T), 0 = off (default: the spec's)")
     d.add_argument("--json", metavar="OUT.json", help="write [{filename, width, height, lines, scores}] "
                                                        "(the format tplsd eval reads; filename: the file's name)")
     d.add_argument("--draw", metavar="OUT_DIR", help="write an overlay OUT_DIR/<stem>.png per image")
@@ -345,6 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
                                               "--calibrate: move segments onto the line map's ridge (default 0 = off)")
     x.add_argument("--extend", type=float, help="default extend threshold stored in the spec, also used by --calibrate: "
                                                 "grow segment ends along the line map's ridge (default 0 = off)")
+    x.add_argument("--trim", type=float, help="default trim threshold stored in the spec, also used by --calibrate: "
+                                              "pull back segment ends past the line map's ridge (default 0 = off)")
     x.add_argument("--family", help="model family name stored in the spec (default tplsd-<variant>)")
     x.add_argument("--dynamic", action="store_true", help="dynamic batch and input size in the graph "
                                                           "(the spec still names one input size)")

@@ -44,6 +44,7 @@ def decode(
     dedupe: Optional[float] = None,
     snap: Optional[float] = None,
     extend: Optional[float] = None,
+    trim: Optional[float] = None,
     scale: Optional[Scale] = None,
     clip: Optional[bool] = None,
     canonical_order: Optional[bool] = None,
@@ -72,6 +73,10 @@ def decode(
       highest value within 1.5 map pixels across the segment above ``extend``, and not at the edge
       of that range), stopping 1.5 map pixels short of where it ends. Needs ``line`` (0 = off;
       the packaged default model's spec: 0.5)
+    - ``trim`` then pull back each end that runs past the ridge: stepping inward one map pixel at
+      a time, over at most a third of the segment, the end moves to one map pixel short of the
+      first point that passes ``extend``'s ridge test with threshold ``trim``; unchanged when none
+      does. Needs ``line`` (0 = off)
     - ``scale`` map-to-image scale, a number or ``(sx, sy)`` (1)
     - ``clip`` clip segments to ``[0, W*sx] x [0, H*sy]`` (True)
     - ``canonical_order`` start = left-most endpoint, the upper one if vertical (True)
@@ -84,7 +89,7 @@ def decode(
     ([[2.0, 8.0, 10.0, 8.0]], [0.75])
     """
     opts = _options(alpha=alpha, logits=logits, nms_kernel=nms_kernel, threshold=threshold, top_k=top_k,
-                    min_length=min_length, dedupe=dedupe, snap=snap, extend=extend, scale=scale, clip=clip,
+                    min_length=min_length, dedupe=dedupe, snap=snap, extend=extend, trim=trim, scale=scale, clip=clip,
                     canonical_order=canonical_order)
     line = None if line is None else _f32(line, "line")
     return _core.decode(_f32(root, "root"), _f32(disp, "displacement"), line, spec, opts)

@@ -9,9 +9,12 @@
 //!    index, and the first `top_k` kept;
 //! 4. each peak `(c, r)` gives `start = (c, r) + disp[0..2]`, `end = (c, r) + disp[2..4]` in map
 //!    pixels; segments not longer than `min_length` map pixels are dropped;
-//! 5. with `dedupe > 0` (not in the paper), a segment whose two endpoints both lie within `dedupe`
+//! 5. with a line map and `snap`, `extend` or `trim` on (not in the paper), each segment is moved
+//!    sideways onto the line map's ridge, its ends grown along the ridge, and ends past the ridge
+//!    pulled back, in that order;
+//! 6. with `dedupe > 0` (not in the paper), a segment whose two endpoints both lie within `dedupe`
 //!    map pixels of a better segment already kept is dropped as a duplicate or a piece of it;
-//! 6. coordinates are scaled to the image, clipped to it and put in canonical endpoint order.
+//! 7. coordinates are scaled to the image, clipped to it and put in canonical endpoint order.
 //!
 //! See [`crate::segment`] for the coordinate convention.
 
@@ -54,6 +57,12 @@ pub struct DecodeConfig {
     /// its edge. The end stops at the last such step, less 1.5 map pixels (about the half-width
     /// of the ridge of a line it meets). Needs a line map. 0 disables it (TP-LSD, M-LSD).
     pub extend: f32,
+    /// When positive, pull back each end of a segment (after `snap` and `extend`) that overshoots
+    /// the line map's ridge: stepping inward from the end one map pixel at a time, over at most a
+    /// third of the segment's length, the end moves to one map pixel short of the first point
+    /// that passes `extend`'s ridge test with this threshold; unchanged when none does. Needs a
+    /// line map. 0 disables it (TP-LSD, M-LSD).
+    pub trim: f32,
     /// Map-to-image scale `[sx, sy]`: image coordinate = map coordinate * scale.
     pub scale: [f32; 2],
     /// Clip segments to the image `[0, W_map * sx] x [0, H_map * sy]`, keeping their direction.
@@ -82,6 +91,7 @@ impl DecodeConfig {
             dedupe: 0.0,
             snap: 0.0,
             extend: 0.0,
+            trim: 0.0,
             scale: [1.0, 1.0],
             clip: true,
             canonical_order: true,
@@ -105,9 +115,9 @@ impl DecodeConfig {
         }
     }
 
-    /// The first setting that is on and needs a line map (`snap`, `extend`), with its value.
+    /// The first setting that is on and needs a line map (`snap`, `extend`, `trim`), with its value.
     pub fn needs_line_map(&self) -> Option<(&'static str, f32)> {
-        [("snap", self.snap), ("extend", self.extend)].into_iter().find(|&(_, v)| v > 0.0)
+        [("snap", self.snap), ("extend", self.extend), ("trim", self.trim)].into_iter().find(|&(_, v)| v > 0.0)
     }
 
     /// Checks every field's range.
@@ -132,6 +142,9 @@ impl DecodeConfig {
         }
         if !(self.extend.is_finite() && self.extend >= 0.0) {
             return Err(Error::InvalidValue(format!("extend must be finite and >= 0, got {}", self.extend)));
+        }
+        if !(self.trim.is_finite() && self.trim >= 0.0) {
+            return Err(Error::InvalidValue(format!("trim must be finite and >= 0, got {}", self.trim)));
         }
         if !self.scale.iter().all(|s| s.is_finite() && *s > 0.0) {
             return Err(Error::InvalidValue(format!("scale must be finite and > 0, got {:?}", self.scale)));
@@ -518,6 +531,9 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
             if cfg.extend > 0.0 {
                 m = extend(m, line, cfg.logits, cfg.extend);
             }
+            if cfg.trim > 0.0 {
+                m = trim(m, line, cfg.logits, cfg.trim);
+            }
         }
         if cfg.dedupe > 0.0 {
             let covered =
@@ -645,6 +661,19 @@ const EXTEND_STEP: f64 = 0.5;
 /// How far [`extend`] moves an end back from the last step on the ridge (map pixels).
 const EXTEND_BACKOFF: f64 = 1.5;
 
+/// Whether `q` (map pixels, inside the map) lies on a ridge of the line map running along the unit
+/// direction whose normal is `n`: the highest value across, within [`EXTEND_REACH`], exceeds `tau`
+/// and lies inside that range, not at its edge. The test of [`extend`] and [`trim`].
+fn on_ridge(line: &ArrayView2<f32>, q: glam::DVec2, n: glam::DVec2, tau: f32, logits: bool) -> bool {
+    let (h, w) = line.dim();
+    if !(q.x >= 0.0 && q.y >= 0.0 && q.x <= (w - 1) as f64 && q.y <= (h - 1) as f64) {
+        return false;
+    }
+    let last = (2.0 * EXTEND_REACH / EXTEND_STEP).round() as usize; // offsets 0..=last
+    let (jm, vm) = peak_across(line, q, n, EXTEND_REACH, EXTEND_STEP, last, logits);
+    vm > tau as f64 && jm > 0 && jm < last
+}
+
 /// `seg` (map pixels) with each end grown along the line map's ridge; see [`DecodeConfig::extend`].
 fn extend(seg: Segment, line: &ArrayView2<f32>, logits: bool, tau: f32) -> Segment {
     let (a, b) = (seg.start.as_dvec2(), seg.end.as_dvec2());
@@ -654,24 +683,36 @@ fn extend(seg: Segment, line: &ArrayView2<f32>, logits: bool, tau: f32) -> Segme
     }
     let u = (b - a) / len;
     let n = glam::DVec2::new(-u.y, u.x);
-    let (h, w) = line.dim();
-    let (xmax, ymax) = ((w - 1) as f64, (h - 1) as f64);
-    let last = (2.0 * EXTEND_REACH / EXTEND_STEP).round() as usize; // offsets 0..=last
-    let on_ridge = |q: glam::DVec2| {
-        if !(q.x >= 0.0 && q.y >= 0.0 && q.x <= xmax && q.y <= ymax) {
-            return false;
-        }
-        let (jm, vm) = peak_across(line, q, n, EXTEND_REACH, EXTEND_STEP, last, logits);
-        vm > tau as f64 && jm > 0 && jm < last
-    };
     let grow = |e: glam::DVec2, dir: glam::DVec2| {
         let mut k = 0usize;
-        while on_ridge(e + dir * (k + 1) as f64) {
+        while on_ridge(line, e + dir * (k + 1) as f64, n, tau, logits) {
             k += 1;
         }
         e + dir * (k as f64 - EXTEND_BACKOFF).max(0.0)
     };
     let (p, q) = (grow(a, -u).as_vec2(), grow(b, u).as_vec2());
+    Segment::new(p.x, p.y, q.x, q.y, seg.score)
+}
+
+/// `seg` (map pixels) with each end that overshoots the line map's ridge pulled back onto it; see
+/// [`DecodeConfig::trim`].
+fn trim(seg: Segment, line: &ArrayView2<f32>, logits: bool, tau: f32) -> Segment {
+    let (a, b) = (seg.start.as_dvec2(), seg.end.as_dvec2());
+    let len = a.distance(b);
+    if len < 4.0 {
+        return seg;
+    }
+    let u = (b - a) / len;
+    let n = glam::DVec2::new(-u.y, u.x);
+    let reach = (len / 3.0).floor() as usize;
+    // `inward` points from the end toward the segment's other end.
+    let pull = |e: glam::DVec2, inward: glam::DVec2| match (0..=reach)
+        .find(|&k| on_ridge(line, e + inward * k as f64, n, tau, logits))
+    {
+        Some(k) => e + inward * k.saturating_sub(1) as f64,
+        None => e,
+    };
+    let (p, q) = (pull(a, u).as_vec2(), pull(b, -u).as_vec2());
     Segment::new(p.x, p.y, q.x, q.y, seg.score)
 }
 
@@ -894,5 +935,38 @@ mod tests {
         // to the line's end at x = 10, and to x = 78 before the crossing ridge, each less 1.5
         assert_eq!(at(0.5), [11.5, 30.0, 76.5, 30.0]);
         assert_eq!(at(1.0), at(0.0));
+    }
+
+    #[test]
+    fn trim_pulls_back_ends_past_the_line_within_a_third_of_the_length() {
+        let (h, w) = (64, 96);
+        // A ridge along y = 30 over x = from..=to; the decoded segment runs from x = 10 to 70.
+        let maps_at = |from: usize, to: usize| {
+            let mut line = Array2::<f32>::zeros((h, w));
+            for x in from..=to {
+                line[[29, x]] = 0.6;
+                line[[30, x]] = 1.0;
+                line[[31, x]] = 0.6;
+            }
+            line
+        };
+        let mut root = Array2::<f32>::zeros((h, w));
+        root[[30, 40]] = 0.9;
+        let mut disp = Array3::<f32>::zeros((4, h, w));
+        disp[[0, 30, 40]] = -30.0;
+        disp[[2, 30, 40]] = 30.0;
+        let at = |line: &Array2<f32>, trim: f32| {
+            let maps = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
+            decode(&maps, &DecodeConfig { trim, ..DecodeConfig::tplsd() }).unwrap()[0].to_array()
+        };
+        let line = maps_at(20, 60);
+        assert_eq!(at(&line, 0.0), [10.0, 30.0, 70.0, 30.0]);
+        // to one map pixel short of where the ridge starts and ends
+        assert_eq!(at(&line, 0.5), [19.0, 30.0, 61.0, 30.0]);
+        assert_eq!(at(&line, 1.0), at(&line, 0.0)); // no point passes the threshold
+        // The ridge starts 25 px in from the left end: more than a third of 60 px.
+        assert_eq!(at(&maps_at(35, 60), 0.5), [10.0, 30.0, 61.0, 30.0]);
+        // Ends on the ridge stay.
+        assert_eq!(at(&maps_at(0, 90), 0.5), [10.0, 30.0, 70.0, 30.0]);
     }
 }

@@ -68,6 +68,7 @@ fn decode_config(
                 "dedupe" => c.dedupe = v.extract()?,
                 "snap" => c.snap = v.extract()?,
                 "extend" => c.extend = v.extract()?,
+                "trim" => c.trim = v.extract()?,
                 "scale" => {
                     c.scale = match v.extract::<f32>() {
                         Ok(s) => [s, s],

@@ -66,8 +66,9 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
     "run": {"seed": 0, "workers": 2, "threads": 0, "amp": True, "log_every": 20, "checkpoint_every": 200,
             "val_every": 10, "device": "auto", "max_steps": 0},  # max_steps: stop (resumably) after N steps
     # validation decoding; dedupe > 0 (map pixels) for models trained with targets.along_radius > 0;
-    # snap > 0 (map pixels) and extend > 0 move and grow segments along the line map's ridge (tplsd.decode)
-    "decode": {"threshold": 0.01, "alpha": 0.5, "dedupe": 0.0, "snap": 0.0, "extend": 0.0},
+    # snap > 0 (map pixels), extend > 0 and trim > 0 move, grow and pull back segments along the line
+    # map's ridge (tplsd.decode)
+    "decode": {"threshold": 0.01, "alpha": 0.5, "dedupe": 0.0, "snap": 0.0, "extend": 0.0, "trim": 0.0},
 }
 
 
@@ -208,7 +209,7 @@ def validate(model, dataset, device, cfg, batch_size: int = 8, progress: bool = 
             dec = decode_batch(maps[0][:, 0], maps[1], maps[2][:, 0], spec="tplsd", scale=scale,
                                threshold=float(cfg["decode"]["threshold"]), alpha=float(cfg["decode"]["alpha"]),
                                dedupe=float(cfg["decode"]["dedupe"]), snap=float(cfg["decode"]["snap"]),
-                               extend=float(cfg["decode"]["extend"]))
+                               extend=float(cfg["decode"]["extend"]), trim=float(cfg["decode"]["trim"]))
             preds, gts = [], []
             for (lines, scores), gt in zip(dec, batch["lines"]):
                 name = f"{k:06d}"

@@ -97,7 +97,7 @@ pub struct ModelSpec {
 
 impl ModelSpec {
     /// Checks decoder settings for this model: their ranges, and that what they need exists
-    /// (`snap` and `extend` need a line output).
+    /// (`snap`, `extend` and `trim` need a line output).
     pub fn check_decode(&self, cfg: &DecodeConfig) -> Result<()> {
         cfg.validate()?;
         match (&self.line_output, cfg.needs_line_map()) {

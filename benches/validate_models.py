@@ -1,0 +1,94 @@
+"""Compare models (or decoder settings) on the synthetic validation scenes, as the default model's
+stages and decoding were chosen (MODEL_CARD.md), without touching any real image.
+
+    python benches/validate_models.py MODEL.onnx [MODEL2.onnx ...] [--count 64] [--out out/validate]
+
+Each model runs through :class:`tplsd.Detector` at its own input size on the validation scenes
+(numbers from 1,000,000,000, which no training run draws and which the trainer validates on),
+rendered at 320, once as rendered ("plain") and once zoomed in 1.6 to 3x as the training stages 3
+to 8 zoom their scenes ("zoomed": a random crop per scene, the same for every model). Each is
+decoded twice at threshold 0.01, so that the metrics see the whole precision-recall curve: as its
+spec decodes ("spec") and with the refinements ``snap``, ``extend`` and ``dedupe`` off ("raw").
+``--option KEY=VALUE`` adds decoder options to the "spec" decoding of every model. Prints and
+writes a table (sAP10, LAP, FH per set and decoding) and ``results.json`` under ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+import tplsd
+import tplsd.metrics as M
+from tplsd.synth import clip_lines, render
+from tplsd.train.data import affine
+
+VAL_SEED = 1_000_000_000
+ZOOM = (1.6, 3.0)
+FH_THRESHOLDS = [round(0.01 * i, 2) for i in range(1, 100)]
+RAW = {"snap": 0.0, "extend": 0.0, "dedupe": 0.0}
+
+
+def scenes(count: int):
+    """The plain and zoomed validation sets: lists of images and ground-truth records."""
+    plain, zoomed = ([], []), ([], [])
+    for k in range(count):
+        s = render(VAL_SEED + k, 320)
+        gt = {"filename": f"synth_{VAL_SEED + k}.png", "width": 320, "height": 320}
+        plain[0].append(s.image)
+        plain[1].append({**gt, "lines": clip_lines(s.lines, 320, 320)})
+        rng = np.random.default_rng([VAL_SEED + k, 7])
+        img, lines = affine(s.image, s.lines, 0.0, rng.uniform(*ZOOM), rng, 4.0)
+        zoomed[0].append(img)
+        zoomed[1].append({**gt, "lines": lines})
+    return {"plain": plain, "zoomed": zoomed}
+
+
+def parse_option(text: str):
+    key, _, value = text.partition("=")
+    if not value:
+        raise argparse.ArgumentTypeError(f"--option {text!r}: expected KEY=VALUE, e.g. extend=0.5")
+    return key, float(value)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("models", nargs="+", help="ONNX models with a tplsd spec")
+    ap.add_argument("--count", type=int, default=64, help="validation scenes (default 64, as the trainer)")
+    ap.add_argument("--option", type=parse_option, action="append", default=[],
+                    help="a decoder option for the 'spec' decoding, KEY=VALUE (repeatable)")
+    ap.add_argument("--out", default="out/validate")
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    sets = scenes(args.count)
+    results = {}
+    for path in args.models:
+        det = tplsd.Detector(path)
+        decodings = {"spec": dict(args.option), "raw": RAW}
+        for (set_name, (images, gts)) in sets.items():
+            for dec_name, options in decodings.items():
+                preds = []
+                for img, gt in tqdm(list(zip(images, gts)), desc=f"{Path(path).name} {set_name} {dec_name}",
+                                    leave=False):
+                    r = det.detect(img, threshold=0.01, **options)
+                    preds.append({"filename": gt["filename"], "lines": r.lines, "scores": r.scores})
+                rep = M.evaluate(preds, gts, fh_thresholds=FH_THRESHOLDS)
+                results.setdefault(path, {})[f"{set_name} {dec_name}"] = {k: rep[k] for k in ("sAP10", "LAP", "FH")}
+    cols = [f"{s} {d}" for s in sets for d in ("spec", "raw")]
+    md = ["| model | " + " | ".join(f"{c}: sAP10 / LAP / FH" for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for path, row in results.items():
+        md.append(f"| {path} | " + " | ".join(f"{row[c]['sAP10']:.1f} / {row[c]['LAP']:.1f} / {row[c]['FH']:.3f}"
+                                              for c in cols) + " |")
+    text = "\n".join(md)
+    print(text)
+    (out / "table.md").write_text(text + "\n")
+    (out / "results.json").write_text(json.dumps({"options": dict(args.option), "results": results}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
