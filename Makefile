@@ -39,9 +39,9 @@ bench:
 	$(PYTHON) benches/bench_decode.py
 	$(PYTHON) benches/bench_metrics.py
 
-# Retrain and re-export the shipped default model (MODEL_CARD.md), in seven stages: about 8 hours
-# on 2 CPU cores. Stage 5 starts from stage 4 as exported (its batch norms folded and frozen), as
-# the shipped model did. The MALLOC_ settings keep glibc from returning and re-faulting the large
+# Retrain and re-export the shipped default model (MODEL_CARD.md), in eight stages: about 9.5 hours
+# on 2 CPU cores. Stages 5 and 8 start from stages 4 and 7 as exported (stage 5: its batch norms
+# folded and frozen), as the shipped model did. The MALLOC_ settings keep glibc from returning and re-faulting the large
 # buffers of every step (measured here: 2.7 s per step instead of 3.3-3.6).
 MALLOC := MALLOC_TRIM_THRESHOLD_=68719476736 MALLOC_TOP_PAD_=1073741824
 default-model:
@@ -54,5 +54,8 @@ default-model:
 	$(MALLOC) tplsd train --config default-whole --out runs/default-whole --resume auto
 	$(MALLOC) tplsd train --config default-whole2 --out runs/default-whole2 --resume auto
 	$(MALLOC) tplsd train --config default-whole3 --out runs/default-whole3 --resume auto
-	tplsd export runs/default-whole3/last.pt python/tplsd/models/default.onnx --input-size 320 \
-		--family tplsd-default --calibrate --snap 3 --extend 0.5 --dedupe 1.5
+	tplsd export runs/default-whole3/last.pt runs/default-whole3/last.onnx --input-size 320 \
+		--family tplsd-default
+	$(MALLOC) tplsd train --config default-whole4 --out runs/default-whole4 --resume auto
+	tplsd export runs/default-whole4/last.pt python/tplsd/models/default.onnx --input-size 320 \
+		--family tplsd-default --calibrate --snap 3 --extend 0.5 --trim 0.5 --dedupe 1.5

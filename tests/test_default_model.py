@@ -19,7 +19,7 @@ def test_default_model_is_packaged_and_small():
     det = tplsd.Detector(p)
     assert det.spec["family"] == "tplsd-default" and det.input_size == (320, 320)
     d = det.spec["decode"]
-    assert (d["snap"], d["extend"], d["dedupe"]) == (3.0, 0.5, 1.5)  # MODEL_CARD.md, "Decoding"
+    assert (d["snap"], d["extend"], d["trim"], d["dedupe"]) == (3.0, 0.5, 0.5, 1.5)  # MODEL_CARD.md, "Decoding"
     assert sorted(q.name for q in p.parent.iterdir()) == ["default.onnx"]  # self-contained, nothing stale beside it
 
 
@@ -33,7 +33,7 @@ def test_detect_without_a_model_uses_the_default():
     full = tplsd.detect(EXAMPLES / "room.png", threshold=0.01)
     rep = M.evaluate([{"filename": "room.png", "lines": full.lines, "scores": full.scores}], example_gt(),
                      metrics=("sap",))
-    assert rep["sAP10"] > 34, rep["sAP10"]  # 38.8 when the model was made
+    assert rep["sAP10"] > 39, rep["sAP10"]  # 44.1 when the model was made
 
 
 def test_cli_detect_without_model(tmp_path, capsys):
@@ -46,7 +46,7 @@ def test_cli_detect_without_model(tmp_path, capsys):
 
 def test_default_model_on_real_images_stays_at_its_measured_level(shared):
     """The 49 real Wireframe images (never seen in training; the model saw synthetic scenes only):
-    a regression guard a little below what MODEL_CARD.md reports (sAP10 16.7, LAP 21.5, FH 0.651).
+    a regression guard a little below what MODEL_CARD.md reports (sAP10 16.2, LAP 20.9, FH 0.658).
     That is still below OpenCV's LSD there on LAP and FH (sAP10: above); benches/compare_models.py
     has the full comparison."""
     from tplsd.io import load_ground_truth
@@ -58,7 +58,7 @@ def test_default_model_on_real_images_stays_at_its_measured_level(shared):
         r = det(shared / "data" / "wireframe" / "images" / g["filename"], threshold=0.01)
         preds.append({"filename": g["filename"], "lines": r.lines, "scores": r.scores})
     rep = M.evaluate(preds, gt, fh_thresholds=[round(0.02 * i, 2) for i in range(1, 50)])
-    assert rep["sAP10"] > 15.5 and rep["LAP"] > 20.0 and rep["FH"] > 0.63, {k: rep[k] for k in ("sAP10", "LAP", "FH")}
+    assert rep["sAP10"] > 15.0 and rep["LAP"] > 19.5 and rep["FH"] > 0.64, {k: rep[k] for k in ("sAP10", "LAP", "FH")}
 
 
 def test_cli_detect_refuses_inputs_whose_outputs_would_collide(tmp_path, capsys):

@@ -118,13 +118,13 @@ def test_synth_dataset_is_deterministic_and_new_each_epoch():
 
 def test_the_default_model_stages_keep_the_ground_truth_they_trained_on():
     """Stages 1-4 of the default model trained on the generator's first ground truth; their configs
-    keep it, so `make default-model` reproduces them. Stages 5 to 7 and every other config use the
+    keep it, so `make default-model` reproduces them. Stages 5 to 8 and every other config use the
     Wireframe convention (lines whole through T-junctions)."""
     from tplsd.synth import render
     from tplsd.train.trainer import _dataset
 
     first = ("default", "default-finetune", "default-zoom", "default-zoom2")
-    for name in first + ("default-whole", "default-whole2", "default-whole3", "tiny"):
+    for name in first + ("default-whole", "default-whole2", "default-whole3", "default-whole4", "tiny"):
         cfg = load_config(name, ["data.synth_length=2", "data.val_length=2", "model.input_size=64", "data.render_size=64"])
         split = name in first
         for which in ("train", "val"):
