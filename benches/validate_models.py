@@ -67,9 +67,14 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     sets = scenes(args.count)
     results = {}
-    for path in args.models:
-        det = tplsd.Detector(path)
-        decodings = {"spec": dict(args.option), "raw": RAW}
+    detectors = {}
+    for path in args.models:  # every model and option checked before the long part
+        try:
+            detectors[path] = tplsd.Detector(path, **dict(args.option))
+        except tplsd.TplsdError as e:
+            raise SystemExit(f"error: {path}: {e}")
+    for path, det in detectors.items():
+        decodings = {"spec": {}, "raw": RAW}
         for (set_name, (images, gts)) in sets.items():
             for dec_name, options in decodings.items():
                 preds = []

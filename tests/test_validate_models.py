@@ -1,0 +1,48 @@
+"""benches/validate_models.py, the script that compares models and decoder options on the synthetic
+validation scenes (MODEL_CARD.md), on two scenes."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import tplsd
+
+SCRIPT = Path(__file__).resolve().parent.parent / "benches" / "validate_models.py"
+
+
+def run(*args):
+    return subprocess.run([sys.executable, str(SCRIPT), *map(str, args)], capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def model():
+    p = tplsd.default_model_path()
+    if p is None:
+        pytest.skip("this build has no packaged default model")
+    return p
+
+
+def test_validate_models_writes_every_set_and_decoding(tmp_path, model):
+    r = run(model, "--count", "2", "--option", "trim=0", "--out", tmp_path)
+    assert r.returncode == 0, r.stderr
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["options"] == {"trim": 0.0}
+    row = res["results"][str(model)]
+    assert set(row) == {"plain spec", "plain raw", "zoomed spec", "zoomed raw"}
+    for cell in row.values():
+        assert 0 <= cell["sAP10"] <= 100 and 0 <= cell["LAP"] <= 100 and 0 <= cell["FH"] <= 1
+    # the refinements change the decoding: spec and raw differ somewhere
+    assert any(row[f"{s} spec"] != row[f"{s} raw"] for s in ("plain", "zoomed"))
+    assert str(model) in (tmp_path / "table.md").read_text() and str(model) in r.stdout
+
+
+def test_validate_models_refuses_bad_options_and_models_up_front(tmp_path, model):
+    r = run(model, "--count", "2", "--option", "trimm=0.5", "--out", tmp_path)
+    assert r.returncode != 0 and 'unknown decoder option "trimm"' in r.stderr and not (tmp_path / "results.json").exists()
+    r = run(model, "--option", "trim", "--out", tmp_path)
+    assert r.returncode != 0 and "expected KEY=VALUE" in r.stderr
+    r = run(tmp_path / "missing.onnx", "--count", "2", "--out", tmp_path)
+    assert r.returncode != 0 and "missing.onnx" in r.stderr
