@@ -706,11 +706,9 @@ fn trim(seg: Segment, line: &ArrayView2<f32>, logits: bool, tau: f32) -> Segment
     let n = glam::DVec2::new(-u.y, u.x);
     let reach = (len / 3.0).floor() as usize;
     // `inward` points from the end toward the segment's other end.
-    let pull = |e: glam::DVec2, inward: glam::DVec2| match (0..=reach)
-        .find(|&k| on_ridge(line, e + inward * k as f64, n, tau, logits))
-    {
-        Some(k) => e + inward * k.saturating_sub(1) as f64,
-        None => e,
+    let pull = |e: glam::DVec2, inward: glam::DVec2| {
+        let first = (0..=reach).find(|&k| on_ridge(line, e + inward * k as f64, n, tau, logits));
+        first.map_or(e, |k| e + inward * k.saturating_sub(1) as f64)
     };
     let (p, q) = (pull(a, u).as_vec2(), pull(b, -u).as_vec2());
     Segment::new(p.x, p.y, q.x, q.y, seg.score)
