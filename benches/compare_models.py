@@ -15,8 +15,10 @@ decoded beforehand). All methods see the same RGB images:
 - M-LSD tiny 320 and 512 from ``../shared/models/mlsd`` with ``--threshold 0.01 --min-length 10``.
 
 The synthetic set is scenes 2,000,000,000 onwards, which no training run draws (training uses
-scene numbers from 0, validation from 1,000,000,000). Writes ``table.md``, ``results.json`` and
-overlays of a few real images (ours | LSD | M-LSD tiny 320 | ground truth) under ``--out``.
+scene numbers from 0, validation from 1,000,000,000). Writes ``table.md``, ``results.json``, the
+precision-recall curves of every method per data set (``pr_real.png``, ``pr_synthetic.png``; sAP10,
+LAP and FH, with matplotlib) and overlays of a few real images (ours | LSD | M-LSD tiny 320 |
+ground truth) under ``--out``.
 """
 
 from __future__ import annotations
@@ -84,7 +86,7 @@ def evaluate(method, images, gts, desc):
     row = {k: rep[k] for k in ("sAP5", "sAP10", "sAP15", "LAP", "FH", "APH")}
     row["lines"] = float(np.mean([len(p["lines"]) for p in preds]))
     row["fps"] = 1.0 / statistics.median(warm)
-    return row, preds
+    return row, preds, rep
 
 
 def overlay(img, lines, color):
@@ -125,13 +127,14 @@ def main():
               for k, s in enumerate(scenes)]
     img_syn = [s.image for s in scenes]
 
-    results, real_preds = {}, {}
+    results, real_preds, reports = {}, {}, {}
     for data, (imgs, gts) in {"Wireframe (49 real images)": (img_real, gt_real),
                               f"synthetic held-out ({len(scenes)})": (img_syn, gt_syn)}.items():
-        results[data] = {}
+        results[data], reports[data] = {}, []
         for name, fn in methods.items():
-            row, preds = evaluate(fn, imgs, gts, f"{name} on {data}")
+            row, preds, rep = evaluate(fn, imgs, gts, f"{name} on {data}")
             results[data][name] = row
+            reports[data].append((name, rep))
             if data.startswith("Wireframe"):
                 real_preds[name] = preds
     cols = ["sAP5", "sAP10", "sAP15", "LAP", "FH", "APH", "lines", "fps"]
@@ -146,6 +149,16 @@ def main():
     print(text)
     (out / "table.md").write_text(text)
     (out / "results.json").write_text(json.dumps(results, indent=1))
+    try:
+        import matplotlib.pyplot as plt
+
+        from tplsd.plot import plot_reports
+
+        for (data, reps), slug in zip(reports.items(), ("real", "synthetic")):
+            plt.close(plot_reports(reps, out / f"pr_{slug}.png"))
+        print(f"wrote {out / 'pr_real.png'} and {out / 'pr_synthetic.png'}")
+    except ImportError as e:
+        print(f"no precision-recall plots ({e}); pip install matplotlib for them")
     od = out / "overlays"
     od.mkdir(exist_ok=True)
     for i in np.linspace(0, len(gt_real) - 1, args.overlays).round().astype(int):
