@@ -121,24 +121,30 @@ def on_ridge(line, q, n, tau, reach, step):
     return v[jm] > tau and 0 < jm < last
 
 
-def extend(seg, line, tau, reach=1.5, step=0.5, backoff=1.5):
-    """Segment [x1, y1, x2, y2] (map pixels, float32) with each end grown straight on, one map
-    pixel at a time, while at the next point (inside the map) the highest bilinear line-map value
-    across the segment (offsets -reach..reach in steps of `step`) exceeds tau and is not at either
-    end of the offsets; the end then moves back by `backoff` (not past where it was)."""
+def move_ends(seg, f):
+    """Segment [x1, y1, x2, y2] (map pixels) with each end e moved to f(e, outward, normal, L),
+    outward the unit direction away from the other end; unchanged when shorter than 4."""
     a, b = np.array(seg[:2], np.float64), np.array(seg[2:], np.float64)
     L = float(np.hypot(*(b - a)))
     if L < 4:
         return seg
     u = (b - a) / L
     n = np.array([-u[1], u[0]])
-    ends = []
-    for e, d in ((a, -u), (b, u)):
+    return [np.float32(v) for v in (*f(a, -u, n, L), *f(b, u, n, L))]
+
+
+def extend(seg, line, tau, reach=1.5, step=0.5, backoff=1.5):
+    """Segment [x1, y1, x2, y2] (map pixels, float32) with each end grown straight on, one map
+    pixel at a time, while at the next point (inside the map) the highest bilinear line-map value
+    across the segment (offsets -reach..reach in steps of `step`) exceeds tau and is not at either
+    end of the offsets; the end then moves back by `backoff` (not past where it was)."""
+    def grow(e, d, n, L):
         k = 0
         while on_ridge(line, e + d * (k + 1), n, tau, reach, step):
             k += 1
-        ends.append(e + d * max(k - backoff, 0.0))
-    return [np.float32(v) for v in (*ends[0], *ends[1])]
+        return e + d * max(k - backoff, 0.0)
+
+    return move_ends(seg, grow)
 
 
 def trim(seg, line, tau, reach=1.5, step=0.5):
@@ -146,17 +152,11 @@ def trim(seg, line, tau, reach=1.5, step=0.5):
     at k = 0, 1, ..., floor(L / 3) map pixels inward from the end, the first point that passes
     `extend`'s ridge test with tau gives the new end, one map pixel before it (k - 1, not less than
     0); no such point leaves the end."""
-    a, b = np.array(seg[:2], np.float64), np.array(seg[2:], np.float64)
-    L = float(np.hypot(*(b - a)))
-    if L < 4:
-        return seg
-    u = (b - a) / L
-    n = np.array([-u[1], u[0]])
-    ends = []
-    for e, d in ((a, u), (b, -u)):
-        hit = next((k for k in range(int(math.floor(L / 3)) + 1) if on_ridge(line, e + d * k, n, tau, reach, step)), None)
-        ends.append(e if hit is None else e + d * max(hit - 1, 0))
-    return [np.float32(v) for v in (*ends[0], *ends[1])]
+    def pull(e, d, n, L):
+        hit = next((k for k in range(int(math.floor(L / 3)) + 1) if on_ridge(line, e - d * k, n, tau, reach, step)), None)
+        return e if hit is None else e - d * max(hit - 1, 0)
+
+    return move_ends(seg, pull)
 
 
 def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold=0.25, top_k=None,

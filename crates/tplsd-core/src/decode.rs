@@ -674,8 +674,10 @@ fn on_ridge(line: &ArrayView2<f32>, q: glam::DVec2, n: glam::DVec2, tau: f32, lo
     vm > tau as f64 && jm > 0 && jm < last
 }
 
-/// `seg` (map pixels) with each end grown along the line map's ridge; see [`DecodeConfig::extend`].
-fn extend(seg: Segment, line: &ArrayView2<f32>, logits: bool, tau: f32) -> Segment {
+/// `seg` (map pixels) with each end `e` moved to `f(e, outward, normal, length)`, `outward` the
+/// unit direction away from the other end and `normal` the segment's unit normal; unchanged when
+/// it is shorter than 4 map pixels. The frame of [`extend`] and [`trim`].
+fn move_ends(seg: Segment, f: impl Fn(glam::DVec2, glam::DVec2, glam::DVec2, f64) -> glam::DVec2) -> Segment {
     let (a, b) = (seg.start.as_dvec2(), seg.end.as_dvec2());
     let len = a.distance(b);
     if len < 4.0 {
@@ -683,35 +685,29 @@ fn extend(seg: Segment, line: &ArrayView2<f32>, logits: bool, tau: f32) -> Segme
     }
     let u = (b - a) / len;
     let n = glam::DVec2::new(-u.y, u.x);
-    let grow = |e: glam::DVec2, dir: glam::DVec2| {
+    let (p, q) = (f(a, -u, n, len).as_vec2(), f(b, u, n, len).as_vec2());
+    Segment::new(p.x, p.y, q.x, q.y, seg.score)
+}
+
+/// `seg` (map pixels) with each end grown along the line map's ridge; see [`DecodeConfig::extend`].
+fn extend(seg: Segment, line: &ArrayView2<f32>, logits: bool, tau: f32) -> Segment {
+    move_ends(seg, |e, out, n, _| {
         let mut k = 0usize;
-        while on_ridge(line, e + dir * (k + 1) as f64, n, tau, logits) {
+        while on_ridge(line, e + out * (k + 1) as f64, n, tau, logits) {
             k += 1;
         }
-        e + dir * (k as f64 - EXTEND_BACKOFF).max(0.0)
-    };
-    let (p, q) = (grow(a, -u).as_vec2(), grow(b, u).as_vec2());
-    Segment::new(p.x, p.y, q.x, q.y, seg.score)
+        e + out * (k as f64 - EXTEND_BACKOFF).max(0.0)
+    })
 }
 
 /// `seg` (map pixels) with each end that overshoots the line map's ridge pulled back onto it; see
 /// [`DecodeConfig::trim`].
 fn trim(seg: Segment, line: &ArrayView2<f32>, logits: bool, tau: f32) -> Segment {
-    let (a, b) = (seg.start.as_dvec2(), seg.end.as_dvec2());
-    let len = a.distance(b);
-    if len < 4.0 {
-        return seg;
-    }
-    let u = (b - a) / len;
-    let n = glam::DVec2::new(-u.y, u.x);
-    let reach = (len / 3.0).floor() as usize;
-    // `inward` points from the end toward the segment's other end.
-    let pull = |e: glam::DVec2, inward: glam::DVec2| {
-        let first = (0..=reach).find(|&k| on_ridge(line, e + inward * k as f64, n, tau, logits));
-        first.map_or(e, |k| e + inward * k.saturating_sub(1) as f64)
-    };
-    let (p, q) = (pull(a, u).as_vec2(), pull(b, -u).as_vec2());
-    Segment::new(p.x, p.y, q.x, q.y, seg.score)
+    move_ends(seg, |e, out, n, len| {
+        let reach = (len / 3.0).floor() as usize;
+        let first = (0..=reach).find(|&k| on_ridge(line, e - out * k as f64, n, tau, logits));
+        first.map_or(e, |k| e - out * k.saturating_sub(1) as f64)
+    })
 }
 
 /// Decodes many images in parallel (rayon). The result for image `i` is at index `i`.
