@@ -246,16 +246,6 @@ def test_snap_moves_a_segment_sideways_onto_the_ridge():
     assert tplsd.decode(root, disp, np.full((h, w), 0.5, np.float32), snap=3.0)[0].tolist() == plain.tolist()
 
 
-def test_snap_needs_a_line_map_and_a_valid_reach():
-    root = np.zeros((8, 8), np.float32)
-    disp = np.zeros((4, 8, 8), np.float32)
-    with pytest.raises(tplsd.InvalidValueError, match="snap = 2 needs a line map"):
-        tplsd.decode(root, disp, snap=2.0)
-    for bad in (-1.0, float("nan"), float("inf")):
-        with pytest.raises(tplsd.InvalidValueError, match="snap must be finite and >= 0"):
-            tplsd.decode(root, disp, np.zeros((8, 8), np.float32), snap=bad)
-
-
 @pytest.mark.parametrize("cfg", [dict(extend=0.5), dict(extend=0.3, snap=3.0, scale=(2.0, 1.5)),
                                  dict(extend=0.6, logits=True), dict(extend=0.5, snap=2.0, dedupe=1.5)])
 @pytest.mark.parametrize("seed", range(3))
@@ -297,14 +287,15 @@ def test_extend_grows_a_segment_to_where_its_line_ends_and_not_past_a_corner():
     assert tplsd.decode(root, disp, line, extend=1.0)[0].tolist() == [[30.0, 30.0, 50.0, 30.0]]
 
 
-def test_extend_needs_a_line_map_and_a_valid_threshold():
+@pytest.mark.parametrize("name, value", [("snap", 2.0), ("extend", 0.5), ("trim", 0.5)])
+def test_line_map_options_need_a_line_map_and_a_valid_value(name, value):
     root = np.zeros((8, 8), np.float32)
     disp = np.zeros((4, 8, 8), np.float32)
-    with pytest.raises(tplsd.InvalidValueError, match="extend = 0.5 needs a line map"):
-        tplsd.decode(root, disp, extend=0.5)
-    for bad in (-1.0, float("nan")):
-        with pytest.raises(tplsd.InvalidValueError, match="extend must be finite and >= 0"):
-            tplsd.decode(root, disp, np.zeros((8, 8), np.float32), extend=bad)
+    with pytest.raises(tplsd.InvalidValueError, match=f"{name} = {value:g} needs a line map"):
+        tplsd.decode(root, disp, **{name: value})
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(tplsd.InvalidValueError, match=f"{name} must be finite and >= 0"):
+            tplsd.decode(root, disp, np.zeros((8, 8), np.float32), **{name: bad})
 
 
 @pytest.mark.parametrize("cfg", [dict(trim=0.5), dict(trim=0.3, snap=3.0, extend=0.5, scale=(2.0, 1.5)),
@@ -345,13 +336,3 @@ def test_trim_pulls_back_ends_past_the_line_and_leaves_ends_on_it():
     # a segment lying on its line keeps its ends
     line[29:32, :] = [0.6], [1.0], [0.6]
     assert tplsd.decode(root, disp, line, trim=0.5)[0].tolist() == [[10.0, 30.0, 70.0, 30.0]]
-
-
-def test_trim_needs_a_line_map_and_a_valid_threshold():
-    root = np.zeros((8, 8), np.float32)
-    disp = np.zeros((4, 8, 8), np.float32)
-    with pytest.raises(tplsd.InvalidValueError, match="trim = 0.5 needs a line map"):
-        tplsd.decode(root, disp, trim=0.5)
-    for bad in (-1.0, float("nan")):
-        with pytest.raises(tplsd.InvalidValueError, match="trim must be finite and >= 0"):
-            tplsd.decode(root, disp, np.zeros((8, 8), np.float32), trim=bad)
