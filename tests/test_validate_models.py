@@ -39,6 +39,21 @@ def test_validate_models_writes_every_set_and_decoding(tmp_path, model):
     assert str(model) in (tmp_path / "table.md").read_text() and str(model) in r.stdout
 
 
+def test_raw_decoding_turns_off_every_refinement_of_the_default_models_spec(model):
+    """"raw" must be TP-LSD's decoding: every setting in which the packaged spec differs from the
+    tplsd preset (but the threshold, which the script sets) is reset to the preset's value."""
+    sys.path.insert(0, str(SCRIPT.parent))
+    try:
+        from validate_models import RAW
+    finally:
+        sys.path.remove(str(SCRIPT.parent))
+    spec = tplsd.Detector(model).spec["decode"]
+    preset = tplsd.Detector(model, spec="tplsd").spec["decode"]
+    differ = {k for k in spec if spec[k] != preset[k] and k != "threshold"}
+    assert differ and differ <= set(RAW), differ - set(RAW)
+    assert all(RAW[k] == preset[k] for k in RAW)
+
+
 def test_validate_models_refuses_bad_options_and_models_up_front(tmp_path, model):
     r = run(model, "--count", "2", "--option", "trimm=0.5", "--out", tmp_path)
     assert r.returncode != 0 and 'unknown decoder option "trimm"' in r.stderr and not (tmp_path / "results.json").exists()

@@ -76,7 +76,8 @@ def decode(
     - ``trim`` then pull back each end that runs past the ridge: stepping inward one map pixel at
       a time, over at most a third of the segment, the end moves to one map pixel short of the
       first point that passes ``extend``'s ridge test with threshold ``trim``; unchanged when none
-      does. Needs ``line`` (0 = off)
+      does. Needs ``line``; use it with ``snap``, which puts the segment on the ridge first (0 = off;
+      the packaged default model's spec: 0.5)
     - ``scale`` map-to-image scale, a number or ``(sx, sy)`` (1)
     - ``clip`` clip segments to ``[0, W*sx] x [0, H*sy]`` (True)
     - ``canonical_order`` start = left-most endpoint, the upper one if vertical (True)

@@ -60,8 +60,9 @@ pub struct DecodeConfig {
     /// When positive, pull back each end of a segment (after `snap` and `extend`) that overshoots
     /// the line map's ridge: stepping inward from the end one map pixel at a time, over at most a
     /// third of the segment's length, the end moves to one map pixel short of the first point
-    /// that passes `extend`'s ridge test with this threshold; unchanged when none does. Needs a
-    /// line map. 0 disables it (TP-LSD, M-LSD).
+    /// that passes `extend`'s ridge test with this threshold; unchanged when none does. Meant to
+    /// follow `snap`, which puts the segment on the ridge first. Needs a line map. 0 disables it
+    /// (TP-LSD, M-LSD).
     pub trim: f32,
     /// Map-to-image scale `[sx, sy]`: image coordinate = map coordinate * scale.
     pub scale: [f32; 2],
