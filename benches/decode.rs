@@ -1,5 +1,5 @@
 //! Decoding speed: one image at 256, 320 and 512 map sizes (also with `snap`, `extend`, `trim`
-//! and `dedupe` at the packaged default model's 3, 0.5, 0.5 and 1.5), and a batch of 64 with rayon.
+//! and `merge` at the packaged default model's 3, 0.5, 0.5 and 1.5), and a batch of 64 with rayon.
 //! Maps mimic a model's output: mostly near zero, with a few thousand local peaks.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
@@ -30,7 +30,7 @@ fn bench(c: &mut Criterion) {
         let m = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
         g.throughput(Throughput::Elements(1));
         g.bench_with_input(BenchmarkId::new("single", n), &m, |b, m| b.iter(|| decode(black_box(m), &cfg).unwrap()));
-        let refine = DecodeConfig { snap: 3.0, extend: 0.5, trim: 0.5, dedupe: 1.5, ..cfg.clone() };
+        let refine = DecodeConfig { snap: 3.0, extend: 0.5, trim: 0.5, merge: 1.5, ..cfg.clone() };
         g.bench_with_input(BenchmarkId::new("single_refine", n), &m, |b, m| {
             b.iter(|| decode(black_box(m), &refine).unwrap())
         });

@@ -8,8 +8,8 @@ Each model runs through :class:`tplsd.Detector` at its own input size on the val
 rendered at 320, once as rendered ("plain") and once zoomed in 1.6 to 3x as the training stages 3
 to 8 zoom their scenes ("zoomed": a random crop per scene, the same for every model). Each is
 decoded twice at threshold 0.01, so that the metrics see the whole precision-recall curve: as its
-spec decodes ("spec") and with the refinements ``snap``, ``extend``, ``trim`` and ``dedupe`` off
-("raw").
+spec decodes ("spec") and with the refinements ``snap``, ``extend``, ``trim``, ``dedupe`` and
+``merge`` off ("raw").
 ``--option KEY=VALUE`` adds decoder options to the "spec" decoding of every model. Prints and
 writes a table (sAP10, LAP, FH per set and decoding) and ``results.json`` under ``--out``.
 """
@@ -31,7 +31,7 @@ from tplsd.train.data import affine
 VAL_SEED = 1_000_000_000
 ZOOM = (1.6, 3.0)
 FH_THRESHOLDS = [round(0.01 * i, 2) for i in range(1, 100)]
-RAW = {"snap": 0.0, "extend": 0.0, "trim": 0.0, "dedupe": 0.0}
+RAW = {"snap": 0.0, "extend": 0.0, "trim": 0.0, "dedupe": 0.0, "merge": 0.0}
 
 
 def scenes(count: int):

@@ -159,8 +159,50 @@ def trim(seg, line, tau, reach=1.5, step=0.5):
     return move_ends(seg, pull)
 
 
+def merge(segs, tol, weight, angle_deg=3.0):
+    """``merge``: ``segs`` a list of ``([x1, y1, x2, y2], score)`` best first, in map pixels.
+    Each joins the first merged segment so far (best first) that has both its ends within ``tol``
+    of it, or of its line with directions within ``angle_deg`` and overlapping extents (then the
+    merged one grows to the union); score ``1 - (1 - s) * prod(1 - weight * s_i)``."""
+    def dist(p, a, b):
+        d = b - a
+        t = 0.0 if d @ d == 0 else min(1.0, max(0.0, ((p - a) @ d) / (d @ d)))
+        return float(np.hypot(*(a + t * d - p)))
+
+    tol, weight = float(tol), float(weight)  # float64 from here, as in tplsd-core
+    groups = []  # [seg, origin, dir, lo, hi, 1 - score, length]
+    for seg, score in segs:
+        a, b = np.array(seg[:2], np.float64), np.array(seg[2:], np.float64)
+        length = float(np.hypot(*(b - a)))
+        u = (b - a) / length if length > 0 else np.array([1.0, 0.0])
+        p = min(max(float(score), 0.0), 1.0)
+        for g in groups:
+            o, gu, lo, hi = g[1], g[2], g[3], g[4]
+            ga, gb = o + lo * gu, o + hi * gu
+            if dist(a, ga, gb) <= tol and dist(b, ga, gb) <= tol:
+                g[5] *= 1 - weight * p
+                break
+            n = np.array([-gu[1], gu[0]])
+            if abs(u @ gu) < np.cos(np.radians(angle_deg)) or abs((a - o) @ n) > tol or abs((b - o) @ n) > tol:
+                continue
+            ta, tb = (a - o) @ gu, (b - o) @ gu
+            if min(ta, tb) <= hi and max(ta, tb) >= lo:
+                g[3], g[4] = min(lo, ta, tb), max(hi, ta, tb)
+                g[5] *= 1 - weight * p
+                break
+        else:
+            groups.append([seg, a, u, 0.0, length, 1 - p, length])
+    out = []
+    for seg, o, u, lo, hi, miss, length in groups:
+        if lo != 0.0 or hi != length:  # grown: the new ends, in float32 as tplsd-core gives them
+            seg = [np.float32(v) for v in (*(o + lo * u), *(o + hi * u))]
+        out.append((seg, np.float32(1 - miss)))
+    return sorted(out, key=lambda t: -t[1])  # stable: ties keep the order of their best pieces
+
+
 def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold=0.25, top_k=None,
-           min_length=0.0, snap_reach=0.0, extend_tau=0.0, trim_tau=0.0, scale=(1.0, 1.0), clip=True, canonical=True, nms=nms_keep):
+           min_length=0.0, snap_reach=0.0, extend_tau=0.0, trim_tau=0.0, merge_tol=0.0, merge_weight=0.2,
+           scale=(1.0, 1.0), clip=True, canonical=True, nms=nms_keep):
     """TP-LSD / M-LSD decoding, step by step."""
     root = root.astype(np.float32)
     f = sigmoid if logits else (lambda a: a.astype(np.float32))
@@ -175,8 +217,7 @@ def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold
     idx = idx[order]
     if top_k is not None:
         idx = idx[:top_k]
-    lines, scores = [], []
-    sx, sy = np.float32(scale[0]), np.float32(scale[1])
+    segs = []
     for i in idx:
         r, c = divmod(int(i), w)
         d = disp_chw[:, r, c].astype(np.float32)
@@ -190,13 +231,19 @@ def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold
             m = extend(m, f(line), extend_tau)
         if trim_tau > 0:
             m = trim(m, f(line), trim_tau)
+        segs.append((m, flat[i]))
+    if merge_tol > 0:
+        segs = merge(segs, merge_tol, merge_weight)
+    lines, scores = [], []
+    sx, sy = np.float32(scale[0]), np.float32(scale[1])
+    for m, score in segs:
         seg = [m[0] * sx, m[1] * sy, m[2] * sx, m[3] * sy]
         if clip:
             seg = clip_segment(*seg, np.float32(w) * sx, np.float32(h) * sy) or seg
         if canonical and (seg[2] < seg[0] or (seg[2] == seg[0] and seg[3] < seg[1])):
             seg = [seg[2], seg[3], seg[0], seg[1]]
         lines.append(seg)
-        scores.append(flat[i])
+        scores.append(score)
     return np.array(lines, np.float32).reshape(-1, 4), np.array(scores, np.float32)
 
 

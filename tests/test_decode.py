@@ -195,7 +195,8 @@ def _rust_and_reference(root, disp, line, cfg):
     kw = _ref_kwargs(cfg)
     kw["threshold"] = 0.0
     ref = ref_decode(root, disp, line, snap_reach=cfg.get("snap", 0.0), extend_tau=cfg.get("extend", 0.0),
-                     trim_tau=cfg.get("trim", 0.0), **kw)
+                     trim_tau=cfg.get("trim", 0.0), merge_tol=cfg.get("merge", 0.0),
+                     merge_weight=np.float32(cfg.get("merge_weight", 0.2)), **kw)
     return tplsd.decode(root, disp, line, threshold=0.0, **cfg), ref
 
 
@@ -336,3 +337,93 @@ def test_trim_pulls_back_ends_past_the_line_and_leaves_ends_on_it():
     # a segment lying on its line keeps its ends
     line[29:32, :] = [0.6], [1.0], [0.6]
     assert tplsd.decode(root, disp, line, trim=0.5)[0].tolist() == [[10.0, 30.0, 70.0, 30.0]]
+
+
+def _pieces_maps(rng, h, w, n_lines=12, per_line=6):
+    """Maps whose roots lie along a few random lines, each root pointing at a random piece of its
+    line (with noise), and a few roots elsewhere: what a model gives on a long line, for ``merge``."""
+    root = np.zeros((h, w), np.float32)
+    disp = np.zeros((4, h, w), np.float32)
+    for _ in range(n_lines):
+        a, b = rng.uniform(2, [w - 3, h - 3], 2), rng.uniform(2, [w - 3, h - 3], 2)
+        for _ in range(per_line):
+            t0, t1 = np.sort(rng.uniform(0, 1, 2))
+            tm = rng.uniform(t0, t1)
+            r, c = np.round(a + tm * (b - a))[::-1].astype(int)
+            p0 = a + t0 * (b - a) + rng.normal(0, 0.4, 2)
+            p1 = a + t1 * (b - a) + rng.normal(0, 0.4, 2)
+            root[r, c] = rng.uniform(0.05, 1.0)
+            disp[:, r, c] = [p0[0] - c, p0[1] - r, p1[0] - c, p1[1] - r]
+    for _ in range(10):
+        r, c = rng.integers(0, h), rng.integers(0, w)
+        root[r, c] = rng.uniform(0.05, 1.0)
+        disp[:, r, c] = rng.normal(0, 8, 4)
+    return root, disp
+
+
+@pytest.mark.parametrize("cfg", [dict(merge=1.5), dict(merge=2.0, merge_weight=0.5, scale=(2.0, 1.5)),
+                                 dict(merge=1.0, merge_weight=0.0, clip=False, canonical_order=False),
+                                 dict(merge=1.5, merge_weight=1.0)])
+@pytest.mark.parametrize("seed", range(4))
+def test_merge_equals_reference_on_random_maps(cfg, seed):
+    rng = np.random.default_rng(400 + seed)
+    h, w = [(64, 64), (40, 90), (96, 48), (32, 32)][seed]
+    root, disp = _pieces_maps(rng, h, w)
+    cfg = dict(cfg, nms_kernel=1)
+    (got, scores), (ref, ref_scores) = _rust_and_reference(root, disp, None, cfg)
+    unmerged, plain_scores = tplsd.decode(root, disp, threshold=0.0, **{k: v for k, v in cfg.items()
+                                                                        if not k.startswith("merge")})
+    assert got.shape == ref.shape and 0 < len(got) < len(unmerged) - 10
+    np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0)
+    np.testing.assert_array_max_ulp(scores, ref_scores, maxulp=1)
+    assert (np.diff(scores) <= 0).all()  # re-ranked, best first
+    grown = {tuple(l) for l in got.tolist()} - {tuple(l) for l in unmerged.tolist()}
+    assert len(grown) >= 3, "merging overlapping pieces of a line should give new, longer segments"
+    if cfg.get("merge_weight", 0.2) == 0:
+        assert set(scores.tolist()) <= set(plain_scores.tolist())  # merged without changing scores
+    else:
+        assert scores.max() > plain_scores.max() or scores.sum() > 0.5 * plain_scores.sum()
+        assert not set(scores.tolist()) <= set(plain_scores.tolist())
+
+
+def test_merge_joins_pieces_of_a_line_and_ranks_it_higher():
+    h, w = 32, 64
+    root = np.zeros((h, w), np.float32)
+    disp = np.zeros((4, h, w), np.float32)
+
+    def put(r, c, score, x1, y1, x2, y2):
+        root[r, c] = score
+        disp[:, r, c] = [x1 - c, y1 - r, x2 - c, y2 - r]
+
+    put(10, 20, 0.55, 10, 10, 30, 10)     # a line along y = 10 found at three roots:
+    put(10, 35, 0.4, 25, 10.5, 45, 10.5)  # overlapping pieces, within 1.5 px of its line
+    put(10, 50, 0.3, 44, 10, 56, 10)
+    put(20, 30, 0.6, 20, 20, 40, 20)      # a line found once, better than any piece above
+    put(12, 9, 0.2, 4, 12, 14, 12)        # parallel to the first, 2 px off: not merged
+    put(10, 60, 0.1, 58, 10, 62, 10)      # collinear, but 2 px beyond its end: not merged
+    lines, scores = tplsd.decode(root, disp, threshold=0.0, nms_kernel=1)
+    assert len(lines) == 6 and scores[0] == np.float32(0.6)
+    lines, scores = tplsd.decode(root, disp, threshold=0.0, nms_kernel=1, merge=1.5)
+    merged = 1 - (1 - 0.55) * (1 - 0.2 * 0.4) * (1 - 0.2 * 0.3)  # 0.611 > 0.6
+    assert scores.tolist() == pytest.approx([merged, 0.6, 0.2, 0.1], abs=1e-6)
+    assert lines[0].tolist() == pytest.approx([10, 10, 56, 10], abs=1e-5)  # the union, on the best piece's line
+    assert lines[1:].tolist() == [[20, 20, 40, 20], [4, 12, 14, 12], [58, 10, 62, 10]]
+    # weight 0: the same geometry, the best piece's score
+    lines0, scores0 = tplsd.decode(root, disp, threshold=0.0, nms_kernel=1, merge=1.5, merge_weight=0.0)
+    np.testing.assert_array_equal(lines0[1], lines[0])
+    assert scores0.tolist() == pytest.approx([0.6, 0.55, 0.2, 0.1])
+    # a tolerance of 3 px also takes the parallel line, which lies within 3 px of the whole one
+    assert len(tplsd.decode(root, disp, threshold=0.0, nms_kernel=1, merge=3.0)[0]) == 3
+
+
+@pytest.mark.parametrize("name, bad, message", [("merge", -1.0, "merge must be finite and >= 0"),
+                                                ("merge", float("nan"), "merge must be finite and >= 0"),
+                                                ("merge", float("inf"), "merge must be finite and >= 0"),
+                                                ("merge_weight", 1.5, r"merge_weight must be in \[0, 1\]"),
+                                                ("merge_weight", -0.1, r"merge_weight must be in \[0, 1\]"),
+                                                ("merge_weight", float("nan"), r"merge_weight must be in \[0, 1\]")])
+def test_merge_refuses_bad_values(name, bad, message):
+    root = np.zeros((8, 8), np.float32)
+    disp = np.zeros((4, 8, 8), np.float32)
+    with pytest.raises(tplsd.InvalidValueError, match=message):
+        tplsd.decode(root, disp, **{name: bad})

@@ -96,6 +96,12 @@ def test_detect_function_and_options(mlsd_dir, wireframe):
         tplsd.Detector(model, spec="mlsd", extend=0.5)
     with pytest.raises(tplsd.InvalidValueError, match="trim = 0.5 needs a line map"):
         tplsd.Detector(model, spec="mlsd", trim=0.5)
+    # merge needs no line map: fewer segments, re-ranked best first, none scored lower than before
+    merged = tplsd.detect(path, model=model, spec="mlsd", merge=1.5)
+    assert 0 < len(merged) < len(r) and np.all(np.diff(merged.scores) <= 0)
+    assert merged.scores.max() >= r.scores.max() and np.all(merged.scores >= r.scores.min())
+    with pytest.raises(tplsd.InvalidValueError, match=r"merge_weight must be in \[0, 1\]"):
+        tplsd.Detector(model, spec="mlsd", merge=1.5, merge_weight=2.0)
     with pytest.raises(tplsd.InvalidValueError, match='unknown decoder option "treshold"'):
         tplsd.Detector(model, spec="mlsd", treshold=0.5)
 
@@ -186,6 +192,9 @@ def test_cli_detect_reports_bad_images_and_keeps_going(mlsd_dir, wireframe, tmp_
     rc = cli(["detect", str(src / images(wireframe)[0].name), "--model", str(mlsd_dir / "mlsd_tiny_512_maps.onnx"),
               "--spec", "mlsd", "--snap", "2"])
     assert rc == 2 and "snap = 2 needs a line map" in capsys.readouterr().err
+    rc = cli(["detect", str(src / images(wireframe)[0].name), "--model", str(mlsd_dir / "mlsd_tiny_512_maps.onnx"),
+              "--spec", "mlsd", "--merge", "1.5", "--merge-weight", "-0.5"])
+    assert rc == 2 and "merge_weight must be in [0, 1], got -0.5" in capsys.readouterr().err
 
 
 def test_without_a_packaged_model_the_error_says_what_to_do(tmp_path, capsys, wireframe, monkeypatch):

@@ -66,7 +66,8 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     try:
         det = Detector(model, args.spec, provider=args.provider, threads=args.threads,
                        threshold=args.threshold, top_k=args.top_k, min_length=args.min_length, dedupe=args.dedupe,
-                       snap=args.snap, extend=args.extend, trim=args.trim)
+                       snap=args.snap, extend=args.extend, trim=args.trim, merge=args.merge,
+                       merge_weight=args.merge_weight)
     except TplsdError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -222,7 +223,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"tplsd export: {e}", file=sys.stderr)
         return 2
-    refine = {k: getattr(args, k) for k in ("dedupe", "snap", "extend", "trim") if getattr(args, k) is not None}
+    refine = {k: getattr(args, k) for k in ("dedupe", "snap", "extend", "trim", "merge", "merge_weight")
+              if getattr(args, k) is not None}
     cfg["decode"].update(refine)  # calibrate with the decoding the spec will hold
     threshold = args.threshold
     if args.calibrate:
@@ -288,6 +290,11 @@ def build_parser() -> argparse.ArgumentParser:
                                                              "stays above T, 0 = off (default: the spec's)")
     d.add_argument("--trim", type=float, metavar="T", help="pull back segment ends that run past the line map's "
                                                            "ridge (above T), 0 = off (default: the spec's)")
+    d.add_argument("--merge", type=float, metavar="D", help="merge segments lying along a better one (ends within D "
+                                                            "map pixels of it or of its line), which grows to cover "
+                                                            "both and ranks higher, 0 = off (default: the spec's)")
+    d.add_argument("--merge-weight", type=float, metavar="W", help="how much each merged segment raises the score, "
+                                                                   "in [0, 1] (default: the spec's)")
     d.add_argument("--json", metavar="OUT.json", help="write [{filename, width, height, lines, scores}] "
                                                        "(the format tplsd eval reads; filename: the file's name)")
     d.add_argument("--draw", metavar="OUT_DIR", help="write an overlay OUT_DIR/<stem>.png per image")
@@ -349,6 +356,11 @@ def build_parser() -> argparse.ArgumentParser:
                                                 "grow segment ends along the line map's ridge (default 0 = off)")
     x.add_argument("--trim", type=float, help="default trim threshold stored in the spec, also used by --calibrate: "
                                               "pull back segment ends past the line map's ridge (default 0 = off)")
+    x.add_argument("--merge", type=float, help="default merge distance (map pixels) stored in the spec, also used by "
+                                               "--calibrate: join segments lying along a better one (default 0 = off)")
+    x.add_argument("--merge-weight", type=float, help="default merge weight stored in the spec, also used by "
+                                                      "--calibrate: how much a merged segment raises the score "
+                                                      "(default 0.2)")
     x.add_argument("--family", help="model family name stored in the spec (default tplsd-<variant>)")
     x.add_argument("--dynamic", action="store_true", help="dynamic batch and input size in the graph "
                                                           "(the spec still names one input size)")

@@ -45,6 +45,8 @@ def decode(
     snap: Optional[float] = None,
     extend: Optional[float] = None,
     trim: Optional[float] = None,
+    merge: Optional[float] = None,
+    merge_weight: Optional[float] = None,
     scale: Optional[Scale] = None,
     clip: Optional[bool] = None,
     canonical_order: Optional[bool] = None,
@@ -78,6 +80,14 @@ def decode(
       first point that passes ``extend``'s ridge test with threshold ``trim``; unchanged when none
       does. Needs ``line``; use it with ``snap``, which puts the segment on the ridge first (0 = off;
       the packaged default model's spec: 0.5)
+    - ``merge`` then merge each segment into a better one it lies along: both its ends within this
+      many map pixels of that segment, or of its line with directions within 3 degrees and
+      overlapping extents (the better one grows to cover both). A long line found at several
+      roots comes out once, whole, and ranks higher (0 = off; the packaged default model's spec:
+      1.5)
+    - ``merge_weight`` how much a merged segment raises the score ``s`` of the one it joins:
+      ``1 - (1 - s) * prod(1 - merge_weight * s_i)`` over the joined scores ``s_i``, read as
+      probabilities (in [0, 1]; 0.2; 0 merges without changing scores)
     - ``scale`` map-to-image scale, a number or ``(sx, sy)`` (1)
     - ``clip`` clip segments to ``[0, W*sx] x [0, H*sy]`` (True)
     - ``canonical_order`` start = left-most endpoint, the upper one if vertical (True)
@@ -90,7 +100,8 @@ def decode(
     ([[2.0, 8.0, 10.0, 8.0]], [0.75])
     """
     opts = _options(alpha=alpha, logits=logits, nms_kernel=nms_kernel, threshold=threshold, top_k=top_k,
-                    min_length=min_length, dedupe=dedupe, snap=snap, extend=extend, trim=trim, scale=scale, clip=clip,
+                    min_length=min_length, dedupe=dedupe, snap=snap, extend=extend, trim=trim, merge=merge,
+                    merge_weight=merge_weight, scale=scale, clip=clip,
                     canonical_order=canonical_order)
     line = None if line is None else _f32(line, "line")
     return _core.decode(_f32(root, "root"), _f32(disp, "displacement"), line, spec, opts)

@@ -14,7 +14,12 @@
 //!    pulled back, in that order;
 //! 6. with `dedupe > 0` (not in the paper), a segment whose two endpoints both lie within `dedupe`
 //!    map pixels of a better segment already kept is dropped as a duplicate or a piece of it;
-//! 7. coordinates are scaled to the image, clipped to it and put in canonical endpoint order.
+//! 7. with `merge > 0` (not in the paper), the segments left are merged in score order: one that
+//!    lies along a better one (both ends within `merge` map pixels of it, or of its line at an
+//!    angle under 3 degrees with their extents overlapping) is joined to it, which grows to cover
+//!    both and gains confidence: its score becomes `1 - (1 - s) * prod(1 - merge_weight * s_i)`
+//!    over the segments joined to it; the segments are then re-ranked by these scores;
+//! 8. coordinates are scaled to the image, clipped to it and put in canonical endpoint order.
 //!
 //! See [`crate::segment`] for the coordinate convention.
 
@@ -64,6 +69,16 @@ pub struct DecodeConfig {
     /// follow `snap`, which puts the segment on the ridge first. Needs a line map. 0 disables it
     /// (TP-LSD, M-LSD).
     pub trim: f32,
+    /// When positive, merge each segment (after all the above) into a better one it lies along:
+    /// both its ends within this many map pixels of that segment, or of that segment's line with
+    /// their directions within 3 degrees and their extents along it overlapping (the better one
+    /// then grows to cover both). A long line found at several roots comes out once, whole, and
+    /// ranked higher than a line found at one: see `merge_weight`. 0 disables it (TP-LSD, M-LSD).
+    pub merge: f32,
+    /// How much each segment merged into another raises that one's score `s`: the merged score is
+    /// `1 - (1 - s) * prod(1 - merge_weight * s_i)` over the merged segments' scores `s_i` (all
+    /// read as probabilities, clamped to [0, 1]). In [0, 1]; 0 merges without changing scores.
+    pub merge_weight: f32,
     /// Map-to-image scale `[sx, sy]`: image coordinate = map coordinate * scale.
     pub scale: [f32; 2],
     /// Clip segments to the image `[0, W_map * sx] x [0, H_map * sy]`, keeping their direction.
@@ -93,6 +108,8 @@ impl DecodeConfig {
             snap: 0.0,
             extend: 0.0,
             trim: 0.0,
+            merge: 0.0,
+            merge_weight: 0.2,
             scale: [1.0, 1.0],
             clip: true,
             canonical_order: true,
@@ -146,6 +163,12 @@ impl DecodeConfig {
         }
         if !(self.trim.is_finite() && self.trim >= 0.0) {
             return Err(Error::InvalidValue(format!("trim must be finite and >= 0, got {}", self.trim)));
+        }
+        if !(self.merge.is_finite() && self.merge >= 0.0) {
+            return Err(Error::InvalidValue(format!("merge must be finite and >= 0, got {}", self.merge)));
+        }
+        if !(0.0..=1.0).contains(&self.merge_weight) {
+            return Err(Error::InvalidValue(format!("merge_weight must be in [0, 1], got {}", self.merge_weight)));
         }
         if !self.scale.iter().all(|s| s.is_finite() && *s > 0.0) {
             return Err(Error::InvalidValue(format!("scale must be finite and > 0, got {:?}", self.scale)));
@@ -511,8 +534,7 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
         return Err(Error::InvalidValue(format!("{name} = {v} needs a line map; these maps have none")));
     }
     let channels = [0, 1, 2, 3].map(|c| maps.disp.index_axis(Axis(0), c));
-    let mut out = Vec::with_capacity(keys.len());
-    let mut kept: Vec<Segment> = Vec::new(); // in map pixels, for `dedupe`
+    let mut kept: Vec<Segment> = Vec::with_capacity(keys.len()); // in map pixels, best first
     for &key in &keys {
         let (row, col) = (key_index(key) / w, key_index(key) % w);
         let d = channels.each_ref().map(|ch| ch[[row, col]]);
@@ -542,18 +564,102 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
             if kept.iter().any(covered) {
                 continue;
             }
-            kept.push(m);
         }
-        let [sx, sy] = cfg.scale;
-        let mut s = Segment::new(m.start.x * sx, m.start.y * sy, m.end.x * sx, m.end.y * sy, m.score);
-        let inside = |v: glam::Vec2| v.x >= 0.0 && v.y >= 0.0 && v.x <= bw && v.y <= bh;
-        if cfg.clip && !(inside(s.start) && inside(s.end)) {
-            // The root point lies inside the image, so some part of the segment always does.
-            s = s.clipped(bw, bh).unwrap_or(s);
-        }
-        out.push(if cfg.canonical_order { s.canonical() } else { s });
+        kept.push(m);
     }
+    if cfg.merge > 0.0 {
+        kept = merge(&kept, cfg.merge, cfg.merge_weight);
+    }
+    let [sx, sy] = cfg.scale;
+    let inside = |v: glam::Vec2| v.x >= 0.0 && v.y >= 0.0 && v.x <= bw && v.y <= bh;
+    let out = kept
+        .into_iter()
+        .map(|m| {
+            let mut s = Segment::new(m.start.x * sx, m.start.y * sy, m.end.x * sx, m.end.y * sy, m.score);
+            if cfg.clip && !(inside(s.start) && inside(s.end)) {
+                // The root point lies inside the image, so some part of the segment always does
+                // (and a merged segment contains its best piece, which has a root inside).
+                s = s.clipped(bw, bh).unwrap_or(s);
+            }
+            if cfg.canonical_order { s.canonical() } else { s }
+        })
+        .collect();
     Ok(out)
+}
+
+/// Directions within this angle count as collinear for [`merge`], in degrees.
+const MERGE_ANGLE_DEG: f64 = 3.0;
+
+/// `merge` (step 7): `segs` best first; returns the merged segments best first by their new
+/// scores (ties in the order of their best pieces). Each segment is tested against the merged
+/// segments so far, best first, and joins the first that takes it.
+fn merge(segs: &[Segment], tol: f32, weight: f32) -> Vec<Segment> {
+    use glam::DVec2;
+    struct Merged {
+        best: Segment,
+        best_len: f64,
+        origin: DVec2,
+        dir: DVec2,
+        // extent along `dir` from `origin`
+        lo: f64,
+        hi: f64,
+        // prod(1 - weight * s_i) times (1 - s) of the best piece: 1 - score
+        miss: f64,
+    }
+    impl Merged {
+        fn ends(&self) -> (DVec2, DVec2) {
+            (self.origin + self.dir * self.lo, self.origin + self.dir * self.hi)
+        }
+    }
+    let near = |(a, b): (DVec2, DVec2), p: DVec2| {
+        let d = b - a;
+        let t = if d.length_squared() > 0.0 { ((p - a).dot(d) / d.length_squared()).clamp(0.0, 1.0) } else { 0.0 };
+        (a + d * t).distance(p)
+    };
+    let (tol, weight, cos_tol) = (tol as f64, weight as f64, MERGE_ANGLE_DEG.to_radians().cos());
+    let mut out: Vec<Merged> = Vec::new();
+    for s in segs {
+        let (a, b) = (s.start.as_dvec2(), s.end.as_dvec2());
+        let len = a.distance(b);
+        let dir = if len > 0.0 { (b - a) / len } else { DVec2::X };
+        let p = (s.score as f64).clamp(0.0, 1.0);
+        let joins = |m: &Merged| -> Option<(f64, f64)> {
+            let ends = m.ends();
+            if near(ends, a) <= tol && near(ends, b) <= tol {
+                return Some((m.lo, m.hi)); // covered: no growth
+            }
+            let n = m.dir.perp();
+            if dir.dot(m.dir).abs() < cos_tol || (a - m.origin).dot(n).abs() > tol || (b - m.origin).dot(n).abs() > tol
+            {
+                return None;
+            }
+            let (ta, tb) = ((a - m.origin).dot(m.dir), (b - m.origin).dot(m.dir));
+            let (lo, hi) = (ta.min(tb), ta.max(tb));
+            (lo <= m.hi && hi >= m.lo).then(|| (m.lo.min(lo), m.hi.max(hi)))
+        };
+        match out.iter_mut().find_map(|m| joins(m).map(|ext| (m, ext))) {
+            Some((m, (lo, hi))) => {
+                m.lo = lo;
+                m.hi = hi;
+                m.miss *= 1.0 - weight * p;
+            }
+            None => out.push(Merged { best: *s, best_len: len, origin: a, dir, lo: 0.0, hi: len, miss: 1.0 - p }),
+        }
+    }
+    let mut merged: Vec<Segment> = out
+        .iter()
+        .map(|m| {
+            let score = (1.0 - m.miss) as f32;
+            if m.lo == 0.0 && m.hi == m.best_len {
+                Segment { score, ..m.best } // unchanged geometry, exactly
+            } else {
+                let (a, b) = m.ends();
+                Segment::new(a.x as f32, a.y as f32, b.x as f32, b.y as f32, score)
+            }
+        })
+        .collect();
+    merged.sort_by(|x, y| y.score.total_cmp(&x.score)); // stable
+    merged
 }
 
 /// Spacing of the offsets [`snap`] tries across a segment, in map pixels.
@@ -963,5 +1069,38 @@ mod tests {
         assert_eq!(at(&maps_at(35, 60), 0.5), [10.0, 30.0, 61.0, 30.0]);
         // Ends on the ridge stay.
         assert_eq!(at(&maps_at(0, 90), 0.5), [10.0, 30.0, 70.0, 30.0]);
+    }
+
+    #[test]
+    fn merge_joins_overlapping_pieces_of_a_line_and_raises_its_score() {
+        let (h, w) = (32, 64);
+        let mut root = Array2::<f32>::zeros((h, w));
+        let mut disp = Array3::<f32>::zeros((4, h, w));
+        let mut put = |r: usize, c: usize, score: f32, [x1, y1, x2, y2]: [f32; 4]| {
+            root[[r, c]] = score;
+            for (ch, v) in [x1 - c as f32, y1 - r as f32, x2 - c as f32, y2 - r as f32].into_iter().enumerate() {
+                disp[[ch, r, c]] = v;
+            }
+        };
+        put(10, 20, 0.55, [10.0, 10.0, 30.0, 10.0]); // three overlapping pieces of a line along y = 10
+        put(10, 35, 0.4, [25.0, 10.5, 45.0, 10.5]);
+        put(10, 50, 0.3, [44.0, 10.0, 56.0, 10.0]);
+        put(20, 30, 0.6, [20.0, 20.0, 40.0, 20.0]); // another line, found once
+        put(10, 60, 0.1, [58.0, 10.0, 62.0, 10.0]); // collinear, 2 px past the end: stays apart
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        let cfg = DecodeConfig { threshold: 0.0, nms_kernel: 1, merge: 1.5, ..DecodeConfig::tplsd() };
+        let got = decode(&m, &cfg).unwrap();
+        let want = (1.0 - (1.0 - 0.55f64) * (1.0 - 0.2 * 0.4) * (1.0 - 0.2 * 0.3)) as f32;
+        assert_eq!(got.len(), 3);
+        assert!((got[0].score - want).abs() < 1e-6 && want > 0.6, "{got:?}");
+        let ends = got[0].to_array();
+        assert!(ends.iter().zip([10.0, 10.0, 56.0, 10.0]).all(|(a, b)| (a - b).abs() < 1e-5), "{ends:?}");
+        assert_eq!(got[1], Segment::new(20.0, 20.0, 40.0, 20.0, 0.6));
+        assert_eq!(got[2].to_array(), [58.0, 10.0, 62.0, 10.0]);
+        let unscored = decode(&m, &DecodeConfig { merge_weight: 0.0, ..cfg.clone() }).unwrap();
+        assert_eq!(unscored.iter().map(|s| s.score).collect::<Vec<_>>(), vec![0.6, 0.55, 0.1]);
+        for bad in [DecodeConfig { merge: -1.0, ..cfg.clone() }, DecodeConfig { merge_weight: 1.5, ..cfg }] {
+            assert!(decode_batch(std::slice::from_ref(&m), &bad).unwrap_err().to_string().contains("merge"));
+        }
     }
 }

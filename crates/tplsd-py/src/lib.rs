@@ -69,6 +69,8 @@ fn decode_config(
                 "snap" => c.snap = v.extract()?,
                 "extend" => c.extend = v.extract()?,
                 "trim" => c.trim = v.extract()?,
+                "merge" => c.merge = v.extract()?,
+                "merge_weight" => c.merge_weight = v.extract()?,
                 "scale" => {
                     c.scale = match v.extract::<f32>() {
                         Ok(s) => [s, s],

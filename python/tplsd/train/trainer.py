@@ -67,8 +67,9 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
             "val_every": 10, "device": "auto", "max_steps": 0},  # max_steps: stop (resumably) after N steps
     # validation decoding; dedupe > 0 (map pixels) for models trained with targets.along_radius > 0;
     # snap > 0 (map pixels), extend > 0 and trim > 0 move, grow and pull back segments along the line
-    # map's ridge (tplsd.decode)
-    "decode": {"threshold": 0.01, "alpha": 0.5, "dedupe": 0.0, "snap": 0.0, "extend": 0.0, "trim": 0.0},
+    # map's ridge; merge > 0 (map pixels) joins segments lying along a better one (tplsd.decode)
+    "decode": {"threshold": 0.01, "alpha": 0.5, "dedupe": 0.0, "snap": 0.0, "extend": 0.0, "trim": 0.0, "merge": 0.0,
+               "merge_weight": 0.2},
 }
 
 
@@ -209,7 +210,8 @@ def validate(model, dataset, device, cfg, batch_size: int = 8, progress: bool = 
             dec = decode_batch(maps[0][:, 0], maps[1], maps[2][:, 0], spec="tplsd", scale=scale,
                                threshold=float(cfg["decode"]["threshold"]), alpha=float(cfg["decode"]["alpha"]),
                                dedupe=float(cfg["decode"]["dedupe"]), snap=float(cfg["decode"]["snap"]),
-                               extend=float(cfg["decode"]["extend"]), trim=float(cfg["decode"]["trim"]))
+                               extend=float(cfg["decode"]["extend"]), trim=float(cfg["decode"]["trim"]),
+                               merge=float(cfg["decode"]["merge"]), merge_weight=float(cfg["decode"]["merge_weight"]))
             preds, gts = [], []
             for (lines, scores), gt in zip(dec, batch["lines"]):
                 name = f"{k:06d}"
