@@ -58,4 +58,4 @@ default-model:
 		--family tplsd-default
 	$(MALLOC) tplsd train --config default-whole4 --out runs/default-whole4 --resume auto
 	tplsd export runs/default-whole4/last.pt python/tplsd/models/default.onnx --input-size 320 \
-		--family tplsd-default --calibrate --snap 3 --extend 0.5 --trim 0.5 --dedupe 1.5
+		--family tplsd-default --calibrate --snap 3 --extend 0.5 --trim 0.5 --merge 1.5 --merge-weight 0.2

@@ -19,7 +19,8 @@ def test_default_model_is_packaged_and_small():
     det = tplsd.Detector(p)
     assert det.spec["family"] == "tplsd-default" and det.input_size == (320, 320)
     d = det.spec["decode"]
-    assert (d["snap"], d["extend"], d["trim"], d["dedupe"]) == (3.0, 0.5, 0.5, 1.5)  # MODEL_CARD.md, "Decoding"
+    settings = (d["snap"], d["extend"], d["trim"], d["dedupe"], d["merge"], d["merge_weight"])
+    assert settings == (3.0, 0.5, 0.5, 0.0, 1.5, 0.2)  # MODEL_CARD.md, "Decoding"
     assert sorted(q.name for q in p.parent.iterdir()) == ["default.onnx"]  # self-contained, nothing stale beside it
 
 
@@ -33,7 +34,7 @@ def test_detect_without_a_model_uses_the_default():
     full = tplsd.detect(EXAMPLES / "room.png", threshold=0.01)
     rep = M.evaluate([{"filename": "room.png", "lines": full.lines, "scores": full.scores}], example_gt(),
                      metrics=("sap",))
-    assert rep["sAP10"] > 39, rep["sAP10"]  # 44.1 when the model was made
+    assert rep["sAP10"] > 39, rep["sAP10"]  # 42.5 when the model was made
 
 
 def test_cli_detect_without_model(tmp_path, capsys):
@@ -44,21 +45,33 @@ def test_cli_detect_without_model(tmp_path, capsys):
         assert im.size == (480, 360)
 
 
-def test_default_model_on_real_images_stays_at_its_measured_level(shared):
-    """The 49 real Wireframe images (never seen in training; the model saw synthetic scenes only):
-    a regression guard a little below what MODEL_CARD.md reports (sAP10 16.2, LAP 20.9, FH 0.658).
-    That is still below OpenCV's LSD there on LAP and FH (sAP10: above); benches/compare_models.py
-    has the full comparison."""
+def test_default_model_beats_lsd_on_real_images(shared):
+    """The 49 real Wireframe images (never seen in training; the model saw synthetic scenes only),
+    run and evaluated as benches/compare_models.py does: the default model must beat OpenCV's LSD
+    on sAP10, LAP and FH (issue 5's bar; MODEL_CARD.md reports 15.9 / 25.5 / 0.681 against LSD's
+    11.3 / 25.1 / 0.672), and stay near its own measured level."""
+    import importlib.util
+
+    import numpy as np
+
     from tplsd.io import load_ground_truth
 
+    bench = Path(__file__).resolve().parent.parent / "benches" / "compare_models.py"
+    spec = importlib.util.spec_from_file_location("compare_models", bench)
+    cm = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cm)
     gt = load_ground_truth(shared / "data" / "wireframe" / "test49.json")
+    images = [np.asarray(Image.open(shared / "data" / "wireframe" / "images" / g["filename"]).convert("RGB"))
+              for g in gt]
     det = tplsd.Detector(tplsd.default_model_path())
-    preds = []
-    for g in gt:
-        r = det(shared / "data" / "wireframe" / "images" / g["filename"], threshold=0.01)
-        preds.append({"filename": g["filename"], "lines": r.lines, "scores": r.scores})
-    rep = M.evaluate(preds, gt, fh_thresholds=[round(0.02 * i, 2) for i in range(1, 50)])
-    assert rep["sAP10"] > 15.0 and rep["LAP"] > 19.5 and rep["FH"] > 0.64, {k: rep[k] for k in ("sAP10", "LAP", "FH")}
+    methods = {"ours": lambda img: (lambda r: (r.lines, r.scores))(det(img, threshold=0.01)), "lsd": cm.lsd_method()}
+    rep = {}
+    for name, run in methods.items():
+        preds = [dict(zip(("lines", "scores"), run(img)), filename=g["filename"]) for img, g in zip(images, gt)]
+        r = M.evaluate(preds, gt, fh_thresholds=cm.FH_THRESHOLDS)
+        rep[name] = {k: r[k] for k in ("sAP10", "LAP", "FH")}
+    assert all(rep["ours"][k] > rep["lsd"][k] for k in ("sAP10", "LAP", "FH")), rep
+    assert rep["ours"]["sAP10"] > 15.0 and rep["ours"]["LAP"] > 25.0 and rep["ours"]["FH"] > 0.675, rep
 
 
 def test_cli_detect_refuses_inputs_whose_outputs_would_collide(tmp_path, capsys):
