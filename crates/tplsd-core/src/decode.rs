@@ -605,10 +605,18 @@ fn merge(segs: &[Segment], tol: f32, weight: f32) -> Vec<Segment> {
         hi: f64,
         // prod(1 - weight * s_i) times (1 - s) of the best piece: 1 - score
         miss: f64,
+        // the bounding box of `ends()`, grown by the tolerance: a quick first test
+        reach: (DVec2, DVec2),
     }
     impl Merged {
         fn ends(&self) -> (DVec2, DVec2) {
             (self.origin + self.dir * self.lo, self.origin + self.dir * self.hi)
+        }
+        fn set_reach(&mut self, tol: f64) {
+            let (a, b) = self.ends();
+            // A little over `tol`, so that rounding never rejects what the exact tests accept.
+            let pad = DVec2::splat(tol * (1.0 + 1e-9) + 1e-9);
+            self.reach = (a.min(b) - pad, a.max(b) + pad);
         }
     }
     let near = |(a, b): (DVec2, DVec2), p: DVec2| {
@@ -623,7 +631,12 @@ fn merge(segs: &[Segment], tol: f32, weight: f32) -> Vec<Segment> {
         let len = a.distance(b);
         let dir = if len > 0.0 { (b - a) / len } else { DVec2::X };
         let p = (s.score as f64).clamp(0.0, 1.0);
+        let (bmin, bmax) = (a.min(b), a.max(b));
         let joins = |m: &Merged| -> Option<(f64, f64)> {
+            // Either test below needs a point of the segment within `tol` of the merged one.
+            if bmax.x < m.reach.0.x || bmax.y < m.reach.0.y || bmin.x > m.reach.1.x || bmin.y > m.reach.1.y {
+                return None;
+            }
             let ends = m.ends();
             if near(ends, a) <= tol && near(ends, b) <= tol {
                 return Some((m.lo, m.hi)); // covered: no growth
@@ -639,11 +652,19 @@ fn merge(segs: &[Segment], tol: f32, weight: f32) -> Vec<Segment> {
         };
         match out.iter_mut().find_map(|m| joins(m).map(|ext| (m, ext))) {
             Some((m, (lo, hi))) => {
-                m.lo = lo;
-                m.hi = hi;
+                if (lo, hi) != (m.lo, m.hi) {
+                    (m.lo, m.hi) = (lo, hi);
+                    m.set_reach(tol);
+                }
                 m.miss *= 1.0 - weight * p;
             }
-            None => out.push(Merged { best: *s, best_len: len, origin: a, dir, lo: 0.0, hi: len, miss: 1.0 - p }),
+            None => {
+                let zero = (DVec2::ZERO, DVec2::ZERO);
+                let mut m =
+                    Merged { best: *s, best_len: len, origin: a, dir, lo: 0.0, hi: len, miss: 1.0 - p, reach: zero };
+                m.set_reach(tol);
+                out.push(m);
+            }
         }
     }
     let mut merged: Vec<Segment> = out
