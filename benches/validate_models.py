@@ -50,10 +50,20 @@ def scenes(count: int):
 
 
 def parse_option(text: str):
+    """``KEY=VALUE``: an integer (``nms_kernel=3``), ``true``/``false``, or a number."""
     key, _, value = text.partition("=")
     if not value:
         raise argparse.ArgumentTypeError(f"--option {text!r}: expected KEY=VALUE, e.g. extend=0.5")
-    return key, float(value)
+    if value.lower() in ("true", "false"):
+        return key, value.lower() == "true"
+    try:
+        return key, int(value)
+    except ValueError:
+        pass
+    try:
+        return key, float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--option {text!r}: {value!r} is not a number, an integer or true/false")
 
 
 def main():

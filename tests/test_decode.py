@@ -427,3 +427,15 @@ def test_merge_refuses_bad_values(name, bad, message):
     disp = np.zeros((4, 8, 8), np.float32)
     with pytest.raises(tplsd.InvalidValueError, match=message):
         tplsd.decode(root, disp, **{name: bad})
+
+
+@pytest.mark.parametrize("name, value, kind", [("nms_kernel", 3.0, "a non-negative integer"),
+                                               ("top_k", -5, "a non-negative integer"),
+                                               ("threshold", "0.5", "a number"),
+                                               ("clip", 1, "True or False"),
+                                               ("scale", (1.0, "x"), "a number or a pair of numbers")])
+def test_a_wrong_type_of_option_is_an_error_naming_it(name, value, kind):
+    root = np.zeros((8, 8), np.float32)
+    disp = np.zeros((4, 8, 8), np.float32)
+    with pytest.raises(tplsd.InvalidValueError, match=f'decoder option "{name}" must be {kind}, got {value!r}'.replace("(", r"\(").replace(")", r"\)")):
+        tplsd.decode(root, disp, **{name: value})

@@ -26,10 +26,10 @@ def model():
 
 
 def test_validate_models_writes_every_set_and_decoding(tmp_path, model):
-    r = run(model, "--count", "2", "--option", "trim=0", "--out", tmp_path)
+    r = run(model, "--count", "2", "--option", "trim=0.0", "--option", "nms_kernel=3", "--out", tmp_path)
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "results.json").read_text())
-    assert res["options"] == {"trim": 0.0}
+    assert res["options"] == {"trim": 0.0, "nms_kernel": 3} and isinstance(res["options"]["nms_kernel"], int)
     row = res["results"][str(model)]
     assert set(row) == {"plain spec", "plain raw", "zoomed spec", "zoomed raw"}
     for cell in row.values():
@@ -59,5 +59,7 @@ def test_validate_models_refuses_bad_options_and_models_up_front(tmp_path, model
     assert r.returncode != 0 and 'unknown decoder option "trimm"' in r.stderr and not (tmp_path / "results.json").exists()
     r = run(model, "--option", "trim", "--out", tmp_path)
     assert r.returncode != 0 and "expected KEY=VALUE" in r.stderr
+    r = run(model, "--option", "trim=half", "--out", tmp_path)
+    assert r.returncode != 0 and "'half' is not a number" in r.stderr
     r = run(tmp_path / "missing.onnx", "--count", "2", "--out", tmp_path)
     assert r.returncode != 0 and "missing.onnx" in r.stderr

@@ -58,27 +58,35 @@ fn decode_config(
                 continue;
             }
             let key: String = k.extract()?;
+            // A value of the wrong type names the option, as a bad value does.
+            let bad = |kind: &str| {
+                let shown = v.repr().map(|r| r.to_string()).unwrap_or_else(|_| "?".into());
+                InvalidValueError::new_err(format!("decoder option {key:?} must be {kind}, got {shown}"))
+            };
+            let num = || v.extract::<f32>().map_err(|_| bad("a number"));
+            let int = || v.extract::<usize>().map_err(|_| bad("a non-negative integer"));
+            let flag = || v.extract::<bool>().map_err(|_| bad("True or False"));
             match key.as_str() {
-                "alpha" => c.alpha = v.extract()?,
-                "logits" => c.logits = v.extract()?,
-                "nms_kernel" => c.nms_kernel = v.extract()?,
-                "threshold" => c.threshold = v.extract()?,
-                "top_k" => c.top_k = Some(v.extract()?),
-                "min_length" => c.min_length = v.extract()?,
-                "dedupe" => c.dedupe = v.extract()?,
-                "snap" => c.snap = v.extract()?,
-                "extend" => c.extend = v.extract()?,
-                "trim" => c.trim = v.extract()?,
-                "merge" => c.merge = v.extract()?,
-                "merge_weight" => c.merge_weight = v.extract()?,
+                "alpha" => c.alpha = num()?,
+                "logits" => c.logits = flag()?,
+                "nms_kernel" => c.nms_kernel = int()?,
+                "threshold" => c.threshold = num()?,
+                "top_k" => c.top_k = Some(int()?),
+                "min_length" => c.min_length = num()?,
+                "dedupe" => c.dedupe = num()?,
+                "snap" => c.snap = num()?,
+                "extend" => c.extend = num()?,
+                "trim" => c.trim = num()?,
+                "merge" => c.merge = num()?,
+                "merge_weight" => c.merge_weight = num()?,
                 "scale" => {
                     c.scale = match v.extract::<f32>() {
                         Ok(s) => [s, s],
-                        Err(_) => v.extract()?,
+                        Err(_) => v.extract().map_err(|_| bad("a number or a pair of numbers"))?,
                     }
                 }
-                "clip" => c.clip = v.extract()?,
-                "canonical_order" => c.canonical_order = v.extract()?,
+                "clip" => c.clip = flag()?,
+                "canonical_order" => c.canonical_order = flag()?,
                 other => {
                     return Err(InvalidValueError::new_err(format!("unknown decoder option {other:?}")));
                 }
