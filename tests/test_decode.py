@@ -358,6 +358,14 @@ def _pieces_maps(rng, h, w, n_lines=12, per_line=6):
         r, c = rng.integers(0, h), rng.integers(0, w)
         root[r, c] = rng.uniform(0.05, 1.0)
         disp[:, r, c] = rng.normal(0, 8, 4)
+    # A line with far-flung ends (tens of thousands of pixels out) and pieces of it: merge's index
+    # lists such a segment everywhere instead of in its grid cells, and tests such a piece against all.
+    r = h // 2
+    far = [(-40000.0, 40000.0), (2.0, 12.0), (10.0, w - 3.0), (-3000.0, 20.0), (-30000.0, 5.0)]
+    for k, (x1, x2) in enumerate(far):
+        c = 2 + 3 * k
+        root[r, c] = 0.99 - 0.2 * k
+        disp[:, r, c] = [x1 - c, 0.3 * k, x2 - c, -0.3 * k]
     return root, disp
 
 

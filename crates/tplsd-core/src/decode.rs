@@ -590,9 +590,15 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
 /// Directions within this angle count as collinear for [`merge`], in degrees.
 const MERGE_ANGLE_DEG: f64 = 3.0;
 
+/// Grid cells that a merged segment's reach may cover before [`merge`] tests it against every
+/// segment instead (a segment with far-flung ends, say).
+const MERGE_MAX_CELLS: f64 = 4096.0;
+
 /// `merge` (step 7): `segs` best first; returns the merged segments best first by their new
 /// scores (ties in the order of their best pieces). Each segment is tested against the merged
-/// segments so far, best first, and joins the first that takes it.
+/// segments so far, best first, and joins the first that takes it. A grid of the merged
+/// segments' reaches keeps this near linear: a segment is only tested against those whose reach
+/// meets its bounding box, since the others cannot take it.
 fn merge(segs: &[Segment], tol: f32, weight: f32) -> Vec<Segment> {
     use glam::DVec2;
     struct Merged {
@@ -625,7 +631,9 @@ fn merge(segs: &[Segment], tol: f32, weight: f32) -> Vec<Segment> {
         (a + d * t).distance(p)
     };
     let (tol, weight, cos_tol) = (tol as f64, weight as f64, MERGE_ANGLE_DEG.to_radians().cos());
+    let mut index = ReachGrid::new((4.0 * tol).max(8.0));
     let mut out: Vec<Merged> = Vec::new();
+    let mut candidates: Vec<usize> = Vec::new();
     for s in segs {
         let (a, b) = (s.start.as_dvec2(), s.end.as_dvec2());
         let len = a.distance(b);
@@ -650,11 +658,14 @@ fn merge(segs: &[Segment], tol: f32, weight: f32) -> Vec<Segment> {
             let (lo, hi) = (ta.min(tb), ta.max(tb));
             (lo <= m.hi && hi >= m.lo).then(|| (m.lo.min(lo), m.hi.max(hi)))
         };
-        match out.iter_mut().find_map(|m| joins(m).map(|ext| (m, ext))) {
-            Some((m, (lo, hi))) => {
+        index.candidates((bmin, bmax), out.len(), &mut candidates);
+        match candidates.iter().find_map(|&i| joins(&out[i]).map(|ext| (i, ext))) {
+            Some((i, (lo, hi))) => {
+                let m = &mut out[i];
                 if (lo, hi) != (m.lo, m.hi) {
                     (m.lo, m.hi) = (lo, hi);
                     m.set_reach(tol);
+                    index.register(i, m.reach);
                 }
                 m.miss *= 1.0 - weight * p;
             }
@@ -663,6 +674,7 @@ fn merge(segs: &[Segment], tol: f32, weight: f32) -> Vec<Segment> {
                 let mut m =
                     Merged { best: *s, best_len: len, origin: a, dir, lo: 0.0, hi: len, miss: 1.0 - p, reach: zero };
                 m.set_reach(tol);
+                index.register(out.len(), m.reach);
                 out.push(m);
             }
         }
@@ -681,6 +693,70 @@ fn merge(segs: &[Segment], tol: f32, weight: f32) -> Vec<Segment> {
         .collect();
     merged.sort_by(|x, y| y.score.total_cmp(&x.score)); // stable
     merged
+}
+
+/// [`merge`]'s index: which merged segments' reaches (boxes) cover each cell of a square grid.
+struct ReachGrid {
+    cell: f64,
+    cells: std::collections::HashMap<(i64, i64), Vec<usize>>,
+    // segments whose reach spans more than MERGE_MAX_CELLS cells: candidates everywhere
+    everywhere: Vec<usize>,
+    // the cells `[x0, y0, x1, y1]` each segment is listed in, by index
+    listed: Vec<Option<[i64; 4]>>,
+}
+
+impl ReachGrid {
+    fn new(cell: f64) -> Self {
+        ReachGrid { cell, cells: Default::default(), everywhere: Vec::new(), listed: Vec::new() }
+    }
+
+    /// The cells `[x0, y0, x1, y1]` a box covers, or None when they are too many.
+    fn cells_of(&self, (lo, hi): (glam::DVec2, glam::DVec2)) -> Option<[i64; 4]> {
+        let span = ((hi.x - lo.x) / self.cell + 2.0) * ((hi.y - lo.y) / self.cell + 2.0);
+        // finite and small here, so the casts are exact
+        (span <= MERGE_MAX_CELLS).then(|| [lo.x, lo.y, hi.x, hi.y].map(|v| (v / self.cell).floor() as i64))
+    }
+
+    /// Lists segment `i` (the next index, or one listed before whose reach has grown) in the
+    /// cells of `reach` it is not listed in yet.
+    fn register(&mut self, i: usize, reach: (glam::DVec2, glam::DVec2)) {
+        if i == self.listed.len() {
+            self.listed.push(None);
+        }
+        let Some(now) = self.cells_of(reach) else {
+            if !self.everywhere.contains(&i) {
+                self.everywhere.push(i);
+            }
+            return;
+        };
+        let before = self.listed[i];
+        for cy in now[1]..=now[3] {
+            for cx in now[0]..=now[2] {
+                if !before.is_some_and(|b| (b[0]..=b[2]).contains(&cx) && (b[1]..=b[3]).contains(&cy)) {
+                    self.cells.entry((cx, cy)).or_default().push(i);
+                }
+            }
+        }
+        self.listed[i] = Some(now);
+    }
+
+    /// Into `out`, ascending (best first): every segment whose reach may meet the box `b`; all
+    /// `n` when `b` spans too many cells.
+    fn candidates(&self, b: (glam::DVec2, glam::DVec2), n: usize, out: &mut Vec<usize>) {
+        out.clear();
+        let Some(c) = self.cells_of(b) else {
+            out.extend(0..n);
+            return;
+        };
+        for cy in c[1]..=c[3] {
+            for cx in c[0]..=c[2] {
+                out.extend(self.cells.get(&(cx, cy)).into_iter().flatten());
+            }
+        }
+        out.extend(&self.everywhere);
+        out.sort_unstable();
+        out.dedup();
+    }
 }
 
 /// Spacing of the offsets [`snap`] tries across a segment, in map pixels.
