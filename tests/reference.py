@@ -170,7 +170,7 @@ def merge(segs, tol, weight, angle_deg=3.0):
         return float(np.hypot(*(a + t * d - p)))
 
     tol, weight = float(tol), float(weight)  # float64 from here, as in tplsd-core
-    groups = []  # [seg, origin, dir, lo, hi, 1 - score, length]
+    groups = []  # [seg, origin, dir, lo, hi, 1 - score, length, score, joined]
     for seg, score in segs:
         a, b = np.array(seg[:2], np.float64), np.array(seg[2:], np.float64)
         length = float(np.hypot(*(b - a)))
@@ -181,6 +181,7 @@ def merge(segs, tol, weight, angle_deg=3.0):
             ga, gb = o + lo * gu, o + hi * gu
             if dist(a, ga, gb) <= tol and dist(b, ga, gb) <= tol:
                 g[5] *= 1 - weight * p
+                g[8] = True
                 break
             n = np.array([-gu[1], gu[0]])
             if abs(u @ gu) < np.cos(np.radians(angle_deg)) or abs((a - o) @ n) > tol or abs((b - o) @ n) > tol:
@@ -189,14 +190,15 @@ def merge(segs, tol, weight, angle_deg=3.0):
             if min(ta, tb) <= hi and max(ta, tb) >= lo:
                 g[3], g[4] = min(lo, ta, tb), max(hi, ta, tb)
                 g[5] *= 1 - weight * p
+                g[8] = True
                 break
         else:
-            groups.append([seg, a, u, 0.0, length, 1 - p, length])
+            groups.append([seg, a, u, 0.0, length, 1 - p, length, score, False])
     out = []
-    for seg, o, u, lo, hi, miss, length in groups:
+    for seg, o, u, lo, hi, miss, length, score, joined in groups:
         if lo != 0.0 or hi != length:  # grown: the new ends, in float32 as tplsd-core gives them
             seg = [np.float32(v) for v in (*(o + lo * u), *(o + hi * u))]
-        out.append((seg, np.float32(1 - miss)))
+        out.append((seg, np.float32(1 - miss) if joined else score))  # a segment alone keeps its score
     return sorted(out, key=lambda t: -t[1])  # stable: ties keep the order of their best pieces
 
 

@@ -422,6 +422,9 @@ def test_merge_joins_pieces_of_a_line_and_ranks_it_higher():
     assert scores0.tolist() == pytest.approx([0.6, 0.55, 0.2, 0.1])
     # a tolerance of 3 px also takes the parallel line, which lies within 3 px of the whole one
     assert len(tplsd.decode(root, disp, threshold=0.0, nms_kernel=1, merge=3.0)[0]) == 3
+    # a segment nothing merges into keeps its score exactly, even one that is not a probability
+    root[20, 30] = 1.7
+    assert tplsd.decode(root, disp, threshold=0.0, nms_kernel=1, merge=1.5)[1][:2].tolist() == pytest.approx([1.7, merged])
 
 
 @pytest.mark.parametrize("name, bad, message", [("merge", -1.0, "merge must be finite and >= 0"),

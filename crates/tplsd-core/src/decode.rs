@@ -77,7 +77,8 @@ pub struct DecodeConfig {
     pub merge: f32,
     /// How much each segment merged into another raises that one's score `s`: the merged score is
     /// `1 - (1 - s) * prod(1 - merge_weight * s_i)` over the merged segments' scores `s_i` (all
-    /// read as probabilities, clamped to [0, 1]). In [0, 1]; 0 merges without changing scores.
+    /// read as probabilities, clamped to [0, 1]); a segment nothing merges into keeps its score.
+    /// In [0, 1]; 0 merges without changing scores.
     pub merge_weight: f32,
     /// Map-to-image scale `[sx, sy]`: image coordinate = map coordinate * scale.
     pub scale: [f32; 2],
@@ -611,6 +612,8 @@ fn merge(segs: &[Segment], tol: f32, weight: f32) -> Vec<Segment> {
         hi: f64,
         // prod(1 - weight * s_i) times (1 - s) of the best piece: 1 - score
         miss: f64,
+        // whether any segment was merged into it (else it keeps its score exactly)
+        joined: bool,
         // the bounding box of `ends()`, grown by the tolerance: a quick first test
         reach: (DVec2, DVec2),
     }
@@ -668,11 +671,13 @@ fn merge(segs: &[Segment], tol: f32, weight: f32) -> Vec<Segment> {
                     index.register(i, m.reach);
                 }
                 m.miss *= 1.0 - weight * p;
+                m.joined = true;
             }
             None => {
                 let zero = (DVec2::ZERO, DVec2::ZERO);
+                let (lo, hi, miss) = (0.0, len, 1.0 - p);
                 let mut m =
-                    Merged { best: *s, best_len: len, origin: a, dir, lo: 0.0, hi: len, miss: 1.0 - p, reach: zero };
+                    Merged { best: *s, best_len: len, origin: a, dir, lo, hi, miss, joined: false, reach: zero };
                 m.set_reach(tol);
                 index.register(out.len(), m.reach);
                 out.push(m);
@@ -682,7 +687,7 @@ fn merge(segs: &[Segment], tol: f32, weight: f32) -> Vec<Segment> {
     let mut merged: Vec<Segment> = out
         .iter()
         .map(|m| {
-            let score = (1.0 - m.miss) as f32;
+            let score = if m.joined { (1.0 - m.miss) as f32 } else { m.best.score };
             if m.lo == 0.0 && m.hi == m.best_len {
                 Segment { score, ..m.best } // unchanged geometry, exactly
             } else {
