@@ -207,11 +207,9 @@ def validate(model, dataset, device, cfg, batch_size: int = 8, progress: bool = 
             o = model(batch["image"].to(device))
             maps = [o[n].float().cpu().numpy() for n in ("root", "disp", "line")]
             scale = size / maps[0].shape[-1]
+            # every [decode] setting is a decoder option of that name (the config accepts no others)
             dec = decode_batch(maps[0][:, 0], maps[1], maps[2][:, 0], spec="tplsd", scale=scale,
-                               threshold=float(cfg["decode"]["threshold"]), alpha=float(cfg["decode"]["alpha"]),
-                               dedupe=float(cfg["decode"]["dedupe"]), snap=float(cfg["decode"]["snap"]),
-                               extend=float(cfg["decode"]["extend"]), trim=float(cfg["decode"]["trim"]),
-                               merge=float(cfg["decode"]["merge"]), merge_weight=float(cfg["decode"]["merge_weight"]))
+                               **{k: float(v) for k, v in cfg["decode"].items()})
             preds, gts = [], []
             for (lines, scores), gt in zip(dec, batch["lines"]):
                 name = f"{k:06d}"
