@@ -37,7 +37,8 @@ from tqdm import tqdm
 import tplsd
 import tplsd.metrics as M
 from tplsd.io import load_ground_truth
-from tplsd.synth import render, rescale_lines
+from tplsd.lines import rescale_lines
+from tplsd.synth import render
 
 SYNTH_SEED = 2_000_000_000
 FH_THRESHOLDS = [round(0.01 * i, 2) for i in range(1, 100)]

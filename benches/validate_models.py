@@ -25,7 +25,8 @@ from tqdm import tqdm
 
 import tplsd
 import tplsd.metrics as M
-from tplsd.synth import clip_lines, render
+from tplsd.lines import clip_lines
+from tplsd.synth import render
 from tplsd.train.data import affine
 
 VAL_SEED = 1_000_000_000

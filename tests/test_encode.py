@@ -68,3 +68,47 @@ def test_along_targets_let_any_root_on_the_segment_decode_it_and_dedupe_keeps_on
         tplsd.decode(root, t["disp"], dedupe=-1.0)
     with pytest.raises(tplsd.InvalidValueError):
         tplsd.encode(lines, (40, 24), (24, 40), along_radius=-1.0)
+
+
+@pytest.mark.parametrize("scale", [1.0, 2.0, 2.5])
+def test_border_and_corner_segments_survive_encode_then_decode(scale):
+    """Segments along all four borders and through the corners of a 640 x 480 image (the image
+    spans [0, 640] x [0, 480]) come back within 0.5 px: a root whose nearest map pixel lies past
+    the last column or row belongs to that column or row."""
+    w, h = 640, 480
+    lines = np.array([[639, 20, 639, 300], [100, 479, 400, 479], [640, 40, 640, 200], [30, 480, 500, 480],
+                      [0, 10, 0, 400], [20, 0, 600, 0], [0, 0, 640, 480], [640, 0, 0, 480], [600, 479.5, 640, 440],
+                      [0.2, 479.8, 3, 470]], np.float32)
+    ms = (round(h / scale), round(w / scale))
+    for l in lines:
+        t = tplsd.encode(l[None], (w, h), ms)
+        assert len(t["segments"]) == 1, l
+        got, _ = tplsd.decode(t["root"], t["disp"], t["line"], threshold=0.5, scale=(w / ms[1], h / ms[0]))
+        want = l if (l[0], l[1]) <= (l[2], l[3]) else l[[2, 3, 0, 1]]
+        assert len(got) == 1 and np.abs(got[0] - want).max() < 0.5, (l, got)
+
+
+def test_real_ground_truth_goes_through_the_training_pipeline_and_back(wireframe):
+    """Wireframe labels through LineDataset (resize to the input, encode) and back through decode
+    and the inverse scale: every segment that has a root pixel of its own returns within 0.5 px
+    (two midpoints on one pixel keep the first segment, by design)."""
+    pytest.importorskip("torch")
+    from tplsd.train.data import LineDataset
+
+    ds = LineDataset(wireframe / "test49.json", wireframe / "images", input_size=512)
+    checked = 0
+    for i in range(0, len(ds), 6):
+        rec, s = ds.records[i], ds[i]
+        gt = np.asarray(rec["lines"], np.float64).reshape(-1, 4)
+        sx, sy = rec["width"] / 512, rec["height"] / 512
+        got, _ = tplsd.decode(s["root"], s["disp"], s["line"], threshold=0.5, scale=(sx, sy), clip=False)
+        mid = (gt[:, :2] + gt[:, 2:]) / 2 / [sx, sy]
+        pix = np.minimum(np.round(mid), 511).astype(int)
+        key = pix[:, 1] * 512 + pix[:, 0]
+        _, first, counts = np.unique(key, return_index=True, return_counts=True)
+        own = first[counts == 1]
+        for l in gt[own]:
+            d = np.minimum(np.abs(got - l).max(1), np.abs(got - l[[2, 3, 0, 1]]).max(1))
+            assert d.min() < 0.5, (rec["filename"], l)
+        checked += len(own)
+    assert checked > 400

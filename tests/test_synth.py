@@ -122,8 +122,10 @@ def test_every_kind_is_deterministic_and_well_formed(kind):
     assert not np.array_equal(a.image, c.image)
     l = a.lines
     assert l.dtype == np.float32 and l.shape[1] == 4
-    assert np.all(l[:, [0, 2]] >= -1e-3) and np.all(l[:, [0, 2]] <= 96 + 1e-3)
-    assert np.all(l[:, [1, 3]] >= -1e-3) and np.all(l[:, [1, 3]] <= 79 + 1e-3)
+    # tplsd's convention (tplsd.lines): the image spans [0, W] x [0, H]; the generator's pixel
+    # centres, on which its edges are clipped, lie half a pixel inside that.
+    assert np.all(l[:, [0, 2]] >= 0.5 - 1e-3) and np.all(l[:, [0, 2]] <= 96.5 + 1e-3)
+    assert np.all(l[:, [1, 3]] >= 0.5 - 1e-3) and np.all(l[:, [1, 3]] <= 79.5 + 1e-3)
     assert np.all(np.hypot(l[:, 2] - l[:, 0], l[:, 3] - l[:, 1]) >= 5 - 1e-3)
 
 

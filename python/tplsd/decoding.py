@@ -156,7 +156,12 @@ def encode(lines, image_size: Tuple[float, float], map_size: Tuple[int, int] = (
       midpoint still yields the whole segment (not in the paper; off by default);
     - ``line`` ``(H, W)``: the segments drawn as 1s (always including each root pixel);
     - ``segments`` ``(K, 4)``: the segments encoded, in map pixels and canonical endpoint order
-      (a segment whose midpoint falls outside the map is left out).
+      (a segment whose midpoint lies outside the image is left out; one on the image whose
+      nearest map pixel is past the last column or row goes to that column or row, and its
+      displacements still reach its endpoints).
+
+    Coordinates follow :mod:`tplsd.lines`: a point ``x`` of the image is the point
+    ``x * W / width`` of the map.
 
     :func:`decode` with ``scale=(width / W, height / H)`` inverts it.
 

@@ -17,7 +17,8 @@ annotations draw lines: in the labels of its 462 test images, a segment's end li
 segment's interior 12,495 times, and only 101 times do two collinear pieces meet at a third
 segment's end.
 
-Coordinates follow tplsd's convention: pixel ``(c, r)`` is centred on ``(c, r)``.
+The ground truth follows tplsd's coordinate convention (:mod:`tplsd.lines`): pixel ``(c, r)`` is
+centred on ``(c + 0.5, r + 0.5)`` and the image spans ``[0, W] x [0, H]``.
 
 >>> from tplsd.synth import render
 >>> s = render(7, size=160)
@@ -39,6 +40,8 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFilter, ImageFont
+
+from .lines import clip_lines
 
 KINDS = ("room", "corridor", "facade", "shapes")
 #: How often each kind is drawn when ``kind`` is not given.
@@ -127,7 +130,8 @@ def render(seed: int, size=320, kind: Optional[str] = None, *, min_contrast: flo
     image, ids, means = _compose(cv, background)
     lines = _ground_truth(cv, ids, means, min_contrast, min_length, split_t_junctions)
     image = _camera(rng, image)
-    return Scene(image, lines.astype(np.float32), kind, int(seed))
+    # The generator works with pixel centres at integers; tplsd's convention has them at + 0.5.
+    return Scene(image, (lines + 0.5).astype(np.float32), kind, int(seed))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -672,7 +676,9 @@ def _ground_truth(cv: _Canvas, ids, means, min_contrast, min_length, split_t_jun
         return np.zeros((0, 4))
     seg = np.array([np.concatenate([a, b]) for a, b in edges])
     segs = []
-    clipped, kept = clip_lines(seg, cv.w, cv.h, min_length, return_index=True)
+    # Inside the generator a pixel's centre sits at integer coordinates: its pixel centres span
+    # [0, w - 1]. render() moves the result to tplsd's convention (tplsd.lines).
+    clipped, kept = clip_lines(seg, cv.w - 1, cv.h - 1, min_length, return_index=True)
     for e, c in zip(kept, clipped):
         p0, p1 = c[:2], c[2:]
         d = p1 - p0
@@ -752,39 +758,6 @@ def _snap(seg, e, p0, u, t0, t1, length, tol=1.5):
         return float(cand[k]) if abs(cand[k] - x) <= tol else x
 
     return nearest(t0), nearest(t1)
-
-
-def rescale_lines(lines: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """Segments ``(N, 4)`` of an image scaled by ``(sx, sy)``, in tplsd's pixel-centre convention:
-    ``x' = (x + 0.5) * sx - 0.5``."""
-    lines = np.asarray(lines)
-    return (lines + 0.5) * np.array([sx, sy, sx, sy], lines.dtype) - 0.5
-
-
-def clip_lines(lines: np.ndarray, w: int, h: int, min_length: float = 0.0, *, return_index: bool = False):
-    """Clip segments ``(N, 4)`` to the image ``[0, w - 1] x [0, h - 1]`` (vectorised Liang-Barsky)
-    and drop those shorter than ``min_length`` afterwards; ``return_index`` also returns the
-    indices of the segments kept."""
-    lines = np.asarray(lines, np.float64).reshape(-1, 4)
-    p, d = lines[:, :2], lines[:, 2:] - lines[:, :2]
-    t0, t1 = np.zeros(len(lines)), np.ones(len(lines))
-    for k, hi in ((0, w - 1), (1, h - 1)):
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ra, rb = (0 - p[:, k]) / d[:, k], (hi - p[:, k]) / d[:, k]
-        lo, up = np.minimum(ra, rb), np.maximum(ra, rb)
-        flat = d[:, k] == 0
-        inside = (p[:, k] >= 0) & (p[:, k] <= hi)
-        lo = np.where(flat, np.where(inside, -np.inf, np.inf), lo)
-        up = np.where(flat, np.where(inside, np.inf, -np.inf), up)
-        t0, t1 = np.maximum(t0, lo), np.minimum(t1, up)
-    keep = t1 > t0
-    t0, t1 = np.where(keep, t0, 0.0), np.where(keep, t1, 0.0)
-    out = np.concatenate([p + t0[:, None] * d, p + t1[:, None] * d], 1)
-    out[:, [0, 2]] = out[:, [0, 2]].clip(0, w - 1)  # float rounding at the border
-    out[:, [1, 3]] = out[:, [1, 3]].clip(0, h - 1)
-    keep &= np.hypot(out[:, 2] - out[:, 0], out[:, 3] - out[:, 1]) >= min_length
-    idx = np.flatnonzero(keep)
-    return (out[idx], idx) if return_index else out[idx].astype(np.float32)
 
 
 def _join_collinear(lines, angle_tol=math.radians(2.0), dist_tol=1.0, gap=1.0):

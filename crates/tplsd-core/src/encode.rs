@@ -54,8 +54,8 @@ pub struct Targets {
     pub disp_mask: Array2<f32>,
     /// Line segmentation map `(H, W)`, 0 or 1.
     pub line: Array2<f32>,
-    /// Segments kept (in map coordinates, canonical order); ones whose midpoint falls outside
-    /// the map are dropped.
+    /// Segments kept (in map coordinates, canonical order); ones whose midpoint lies outside the
+    /// map's span `[0, W] x [0, H]` are dropped.
     pub segments: Vec<Segment>,
 }
 
@@ -88,10 +88,14 @@ pub fn encode(lines: &[[f32; 4]], image_size: [f32; 2], cfg: &EncodeConfig) -> R
         }
         let s = Segment::new(l[0] * sx, l[1] * sy, l[2] * sx, l[3] * sy, 1.0).canonical();
         let m = s.midpoint();
-        let (cx, cy) = (m.x.round() as isize, m.y.round() as isize);
-        if cx < 0 || cy < 0 || cx >= w as isize || cy >= h as isize {
+        // The map spans [0, w] x [0, h] (crate::segment): a midpoint on it whose nearest pixel
+        // lies past the last column or row (x > w - 0.5) belongs to that last column or row, and
+        // its displacements still reach the true endpoints. Midpoints off the span are dropped.
+        if !(m.x >= 0.0 && m.y >= 0.0 && m.x <= w as f32 && m.y <= h as f32) {
             continue;
         }
+        let cx = (m.x.round() as isize).min(w as isize - 1);
+        let cy = (m.y.round() as isize).min(h as isize - 1);
         segments.push(s);
         for dy in -r..=r {
             for dx in -r..=r {
@@ -225,6 +229,41 @@ mod tests {
         assert!(encode(&[], [16.0, 16.0], &EncodeConfig { window: 4, ..cfg.clone() }).is_err());
         // A midpoint outside the map is dropped, not wrapped.
         assert!(encode(&[[20.0, 20.0, 30.0, 30.0]], [16.0, 16.0], &cfg).unwrap().segments.is_empty());
+    }
+
+    #[test]
+    fn border_segments_survive_encode_then_decode() {
+        // Segments along all four borders and through the corners of a 640 x 480 image, at map
+        // scales 1, 2 and 2.5: a root past the last column or row belongs to the last one.
+        let (w, h) = (640.0f32, 480.0f32);
+        let lines = [
+            [639.0, 20.0, 639.0, 300.0],
+            [100.0, 479.0, 400.0, 479.0],
+            [640.0, 40.0, 640.0, 200.0],
+            [30.0, 480.0, 500.0, 480.0],
+            [0.0, 10.0, 0.0, 400.0],
+            [20.0, 0.0, 600.0, 0.0],
+            [0.0, 0.0, 640.0, 480.0],
+            [640.0, 0.0, 0.0, 480.0],
+            [600.0, 479.5, 640.0, 440.0],
+        ];
+        for scale in [1.0f32, 2.0, 2.5] {
+            let map = [(h / scale).round() as usize, (w / scale).round() as usize];
+            let (sx, sy) = (w / map[1] as f32, h / map[0] as f32);
+            for l in &lines {
+                let cfg = EncodeConfig { map_size: map, ..EncodeConfig::default() };
+                let t = encode(&[*l], [w, h], &cfg).unwrap();
+                assert_eq!(t.segments.len(), 1, "{l:?} at scale {scale}");
+                let maps = Maps::new(t.root.view(), t.disp.view(), Some(t.line.view())).unwrap();
+                let dc = DecodeConfig { threshold: 0.5, scale: [sx, sy], ..DecodeConfig::tplsd() };
+                let got = decode(&maps, &dc).unwrap();
+                let want = Segment::new(l[0], l[1], l[2], l[3], 1.0).canonical();
+                assert!(
+                    got.iter().any(|g| g.start.distance(want.start) < 0.5 && g.end.distance(want.end) < 0.5),
+                    "{l:?} at scale {scale}: got {got:?}"
+                );
+            }
+        }
     }
 
     #[test]
