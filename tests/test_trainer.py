@@ -27,8 +27,8 @@ def picture(w=120, h=90):
     img = Image.new("RGB", (w, h), (20, 20, 20))
     lines = np.array([[10, 15, 100, 30], [30, 70, 60, 10], [5, 80, 110, 80]], float)
     d = ImageDraw.Draw(img)
-    for x1, y1, x2, y2 in lines:
-        d.line([(x1, y1), (x2, y2)], fill=(255, 255, 255), width=3)
+    for x1, y1, x2, y2 in lines:  # ImageDraw puts pixel centres at integers; tplsd at + 0.5 (tplsd.lines)
+        d.line([(x1 - 0.5, y1 - 0.5), (x2 - 0.5, y2 - 0.5)], fill=(255, 255, 255), width=3)
     return np.asarray(img), lines
 
 
@@ -36,8 +36,8 @@ def brightness_along(image, lines):
     vals = []
     for x1, y1, x2, y2 in lines:
         t = np.linspace(0.05, 0.95, 40)
-        xs = np.clip(np.round(x1 + (x2 - x1) * t).astype(int), 0, image.shape[1] - 1)
-        ys = np.clip(np.round(y1 + (y2 - y1) * t).astype(int), 0, image.shape[0] - 1)
+        xs = np.clip(np.floor(x1 + (x2 - x1) * t).astype(int), 0, image.shape[1] - 1)  # the pixel holding the point
+        ys = np.clip(np.floor(y1 + (y2 - y1) * t).astype(int), 0, image.shape[0] - 1)
         vals.append(image[ys, xs].mean())
     return np.array(vals)
 
@@ -52,7 +52,7 @@ def test_augmented_lines_stay_on_the_augmented_image(aug):
         im, l = aug(image, lines, np.random.default_rng(seed))
         assert im.shape == image.shape and len(l) >= 1
         assert brightness_along(im, l).min() > 150, (seed, l)
-        assert np.all(l[:, [0, 2]] >= 0) and np.all(l[:, [0, 2]] <= image.shape[1] - 1)
+        assert np.all(l[:, [0, 2]] >= 0) and np.all(l[:, [0, 2]] <= image.shape[1])  # the image spans [0, W]
 
 
 def test_square_rot90_moves_lines_with_the_image():
@@ -72,15 +72,22 @@ def test_flipped_image_has_flipped_targets():
     image = np.asarray(img)
     a = make_sample(image, lines, 64)
     im, l = Augment(hflip=1, vflip=0)(image, lines, np.random.default_rng(0))
+    np.testing.assert_allclose(l, np.c_[64 - lines[:, 0], lines[:, 1], 64 - lines[:, 2], lines[:, 3]])  # x' = W - x
     b = make_sample(im, l, 64)
-    np.testing.assert_allclose(b["root"], a["root"][:, ::-1], atol=1e-6)
-    np.testing.assert_allclose(b["line"], a["line"][:, ::-1])
     np.testing.assert_allclose(b["image"], a["image"][:, :, ::-1], atol=2e-2)  # lighting blur is not flip-exact
+    # The targets decode to the mirrored segments (map pixel c stands for the point c, so the
+    # root pixels themselves need not mirror exactly).
+    da = tplsd.decode(a["root"], a["disp"], a["line"], threshold=0.5)[0]
+    db = tplsd.decode(b["root"], b["disp"], b["line"], threshold=0.5)[0]
+    mirrored = np.c_[64 - da[:, 2], da[:, 3], 64 - da[:, 0], da[:, 1]]
+    assert len(da) == len(db) == 2
+    for m in mirrored:
+        assert np.abs(db - m).max(1).min() < 1e-4, (m, db)
 
 
 def test_clip_lines_drops_short_and_outside():
     l = clip_lines(np.array([[-10, 5, 50, 5], [200, 200, 300, 300], [3, 3, 5, 3], [10, -20, 10, 200]]), 64, 48, 4)
-    np.testing.assert_allclose(l, [[0, 5, 50, 5], [10, 0, 10, 47]])
+    np.testing.assert_allclose(l, [[0, 5, 50, 5], [10, 0, 10, 48]])  # the image spans [0, 64] x [0, 48]
 
 
 def test_make_sample_passes_the_target_settings():
@@ -96,8 +103,7 @@ def test_make_sample_scales_lines_and_encodes():
     image, lines = picture(120, 90)
     s = make_sample(image, lines, 60)
     assert s["image"].shape == (3, 60, 60) and s["root"].shape == (60, 60) and s["disp"].shape == (4, 60, 60)
-    np.testing.assert_allclose(s["lines"][0], [(10.5) * 0.5 - 0.5, (15.5) * 60 / 90 - 0.5, 100.5 * 0.5 - 0.5,
-                                               30.5 * 60 / 90 - 0.5], atol=1e-4)
+    np.testing.assert_allclose(s["lines"][0], [10 * 0.5, 15 * 60 / 90, 100 * 0.5, 30 * 60 / 90], atol=1e-4)  # x * s
     dec = tplsd.decode(s["root"], s["disp"], s["line"], threshold=0.5)[0]
     assert len(dec) == 3
     q = make_sample(image, lines, 64, 16)  # a stride-4 model's maps
@@ -140,7 +146,7 @@ def test_line_dataset_reads_synth_output_and_rescales(tmp_path):
     assert len(ds) == 2
     s = ds[0]
     raw = json.loads((tmp_path / "train.json").read_text())[0]
-    np.testing.assert_allclose(s["lines"][:2], (np.array(raw["lines"][:2]) + 0.5) * 0.5 - 0.5, atol=1e-3)
+    np.testing.assert_allclose(s["lines"][:2], np.array(raw["lines"][:2]) * 0.5, atol=1e-3)  # x * s (tplsd.lines)
     os.remove(tmp_path / "images" / raw["filename"])
     with pytest.raises(tplsd.TplsdIOError, match="not found"):
         LineDataset(tmp_path / "train.json")

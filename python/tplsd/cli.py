@@ -12,13 +12,14 @@ from typing import List, Optional, Sequence
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 
 
-def _expand(inputs: Sequence[str]) -> List[Path]:
-    """Files as given; directories as their image files (sorted, not recursive)."""
+def _expand(inputs: Sequence[str], recursive: bool = False) -> List[Path]:
+    """Files as given; directories as their image files, sorted (``recursive``: in subfolders too)."""
     out: List[Path] = []
     for s in inputs:
         p = Path(s)
         if p.is_dir():
-            out.extend(sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES and f.is_file()))
+            found = p.rglob("*") if recursive else p.iterdir()
+            out.extend(sorted(f for f in found if f.suffix.lower() in IMAGE_SUFFIXES and f.is_file()))
         else:
             out.append(p)
     return out
@@ -96,6 +97,48 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         print(f"wrote {len(records)} overlays to {args.draw}", file=sys.stderr)
     if failed:
         print(f"error: {len(failed)} of {len(images)} images failed: " + ", ".join(map(str, failed)), file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_label(args: argparse.Namespace) -> int:
+    from . import TplsdError
+    from .detector import Detector, label_images
+
+    images = _expand(args.images, recursive=True)
+    if not images:
+        print("error: no images found in " + " ".join(args.images), file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        print(f"error: --out {out}: the folder {out.parent} does not exist", file=sys.stderr)
+        return 2
+    if out.is_dir():
+        print(f"error: --out {out} is a folder; give a JSON file name", file=sys.stderr)
+        return 2
+    root = Path(args.root) if args.root else Path(os.path.commonpath([p.resolve().parent for p in images]))
+    try:
+        [p.resolve().relative_to(root.resolve()) for p in images]
+    except ValueError:
+        print(f"error: --root {root} does not contain every image", file=sys.stderr)
+        return 2
+    try:
+        det = Detector(args.model, args.spec, threads=args.threads, threshold=args.threshold,
+                       min_length=args.min_length)
+    except TplsdError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    records, failed = label_images(det, images, root)
+    tmp = out.with_name(out.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(records, f)
+    os.replace(tmp, out)
+    n = sum(len(r["lines"]) for r in records)
+    print(f"wrote {len(records)} images, {n} segments to {out} (file names relative to {root}; "
+          f"train with --images {root})", file=sys.stderr)
+    if failed:
+        print(f"warning: {len(failed)} of {len(images)} images could not be read and were skipped: "
+              + ", ".join(map(str, failed[:10])) + (" ..." if len(failed) > 10 else ""), file=sys.stderr)
         return 1
     return 0
 
@@ -189,6 +232,23 @@ def _cmd_train(args: argparse.Namespace) -> int:
         return 2
     from .train.trainer import load_config, train
 
+    if args.recipe:
+        from .train import recipe
+
+        if args.config or any(v is not None for v in (args.data, args.images, args.val, args.val_images, args.resume)):
+            print("tplsd train: --recipe takes the place of --config, --data, --images, --val, --val-images and --resume "
+                  "(a recipe resumes by itself)", file=sys.stderr)
+            return 2
+        try:
+            recipe.run(args.recipe, args.shared, None if args.out == "runs/train" else args.out, args.export,
+                       list(args.set or []))
+        except (ValueError, FileNotFoundError) as e:
+            print(f"tplsd train: {e}", file=sys.stderr)
+            return 2
+        return 0
+    if not args.config:
+        print("tplsd train: give --config (a TOML file or bundled config) or --recipe", file=sys.stderr)
+        return 2
     overrides = list(args.set or [])
     for flag, key in ((args.data, "data.train"), (args.images, "data.train_images"), (args.val, "data.val"),
                       (args.val_images, "data.val_images")):
@@ -266,7 +326,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
-    from .train import list_configs
+    from .train import list_configs, list_recipes
 
     p = argparse.ArgumentParser(prog="tplsd", description="Line segment detection with TP-LSD tri-points.")
     p.add_argument("--version", action="version", version=f"tplsd {__version__}")
@@ -320,18 +380,43 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--plot", metavar="PR.png", help="draw the precision-recall curves")
     e.set_defaults(func=_cmd_eval)
 
+    lb = sub.add_parser("label", help="label images with a teacher model, as training ground truth",
+                        description="Run a teacher model on images (folders are searched recursively) and write "
+                                    "its segments as Wireframe-layout ground truth [{filename, width, height, lines}], "
+                                    "which tplsd train --data and tplsd eval --gt read. Deterministic; unreadable "
+                                    "images are named and skipped (exit status 1), the rest are kept.")
+    lb.add_argument("images", nargs="+", help="image files or directories of images")
+    lb.add_argument("--model", required=True, help="teacher ONNX model, e.g. mlsd_large_512_maps.onnx")
+    lb.add_argument("--spec", help="model spec: preset 'tplsd', 'mlsd' or 'mobile', or a JSON file "
+                                   "(default: the spec stored in the model)")
+    lb.add_argument("--threshold", type=float, default=0.25, help="keep segments with score > T (default 0.25)")
+    lb.add_argument("--min-length", type=float, default=10.0,
+                    help="drop segments not longer than this, in the model's map pixels (default 10)")
+    lb.add_argument("--out", required=True, metavar="LABELS.json", help="ground truth file to write")
+    lb.add_argument("--root", help="file names are written relative to this folder (default: the inputs' "
+                                   "common folder); pass it to tplsd train as --images")
+    lb.add_argument("--threads", type=int, default=0, help="ONNX Runtime threads (default 0: its choice)")
+    lb.set_defaults(func=_cmd_label)
+
     t = sub.add_parser("train", help="train a TP-LSD model (needs tplsd[train])",
                        description="Train a TP-LSD network. CONFIG is a TOML file or a bundled config "
                                    f"({', '.join(list_configs())}). To fine-tune a checkpoint or an exported ONNX file "
                                    "rather than resume it: --set model.init='PATH'. Multi-GPU or multi-node: run under "
                                    "torchrun, e.g. torchrun --nproc_per_node 4 -m tplsd train --config lite ...")
-    t.add_argument("--config", required=True, help="TOML config file or bundled config name")
+    t.add_argument("--config", help="TOML config file or bundled config name")
+    t.add_argument("--recipe", help="a whole multi-stage training in one file (bundled: "
+                                    f"{', '.join(list_recipes())}): labels, stages and export; run it again to resume")
+    t.add_argument("--shared", default="../shared", help="with --recipe: the folder of the teacher, encoder and photos "
+                                                         "(default ../shared)")
+    t.add_argument("--export", metavar="OUT.onnx", help="with --recipe: where to write the model (default: the "
+                                                        "recipe's, else OUT/model.onnx)")
     t.add_argument("--data", help="training annotations (Wireframe/HAWP JSON, tplsd synth JSON, YorkUrban "
                                   "folder) or 'synth' (sets data.train)")
     t.add_argument("--images", help="image folder for --data (default: 'images' beside it)")
     t.add_argument("--val", help="validation annotations, 'synth', or '' for none (sets data.val)")
     t.add_argument("--val-images", help="image folder for --val")
-    t.add_argument("--out", default="runs/train", help="run directory: checkpoints, log.jsonl, tb/ (default runs/train)")
+    t.add_argument("--out", default="runs/train", help="run directory: checkpoints, log.jsonl, tb/ (default runs/train; "
+                                                       "with --recipe runs/RECIPE)")
     t.add_argument("--resume", metavar="CKPT", help="continue from a checkpoint (same run: optimiser, schedule, data order); "
                                                   "'auto': OUT/last.pt if it exists")
     t.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",

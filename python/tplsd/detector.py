@@ -188,3 +188,27 @@ def detect(image: ImageLike, model: Union[str, os.PathLike, None] = None, *, spe
     if key not in _cache:
         _cache[key] = Detector(model, spec)
     return _cache[key].detect(image, **options)
+
+
+def label_images(det: Detector, paths, root: Union[str, os.PathLike], *, progress: bool = True):
+    """Run ``det`` (a teacher) over image ``paths`` and return ``(records, failed)``: Wireframe-layout
+    ground truth ``[{"filename", "width", "height", "lines"}]`` with file names relative to
+    ``root`` (in the order given), and the paths that could not be read, which are skipped and
+    named on stderr. Deterministic for a given model and settings (what ``tplsd label`` writes)."""
+    import sys
+
+    from tqdm.auto import tqdm
+
+    root = Path(root).resolve()
+    records, failed = [], []
+    for path in tqdm(list(paths), desc="label", unit="img", file=sys.stderr, disable=not progress, mininterval=5):
+        name = Path(path).resolve().relative_to(root).as_posix()
+        try:
+            r = det.detect(path)
+        except (_core.TplsdError, OSError) as e:
+            failed.append(Path(path))
+            tqdm.write(f"skipped: {e}", file=sys.stderr)
+            continue
+        records.append({"filename": name, "width": r.width, "height": r.height,
+                        "lines": r.lines.astype(float).round(2).tolist()})
+    return records, failed

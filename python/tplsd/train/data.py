@@ -29,7 +29,8 @@ from PIL import Image
 from .. import _core
 from ..decoding import encode
 from ..io import load_ground_truth
-from ..synth import clip_lines, render, rescale_lines
+from ..lines import clip_lines, flip_lines, rescale_lines
+from ..synth import render
 
 
 @dataclass
@@ -39,6 +40,10 @@ class Augment:
     ``rotate``: the largest rotation in degrees; ``scale``: the zoom range (1 = the whole image;
     zooming in crops). Rotation also zooms in just enough that no empty corner shows, so no edge
     without ground truth appears. ``rot90``: also rotate by multiples of 90 degrees (square inputs).
+    ``photometric``: the strength of random brightness, contrast, saturation and gamma changes
+    (0: off; 0.3 moves each by up to about 30%), with a Gaussian blur or sensor noise one time in
+    four each. ``crop``: train on a random ``crop x crop`` window of the model input (0: the whole
+    input); the pixel scale stays the one of inference, the cost falls with the area.
     """
 
     hflip: float = 0.5
@@ -47,26 +52,54 @@ class Augment:
     rotate: float = 0.0
     scale: Tuple[float, float] = (1.0, 1.0)
     min_length: float = 4.0
+    photometric: float = 0.0
+    crop: int = 0
 
     def __call__(self, image: np.ndarray, lines: np.ndarray, rng: np.random.Generator):
+        if self.photometric > 0:
+            image = photometric(image, self.photometric, rng)
         h, w = image.shape[:2]
         lines = np.asarray(lines, np.float64).reshape(-1, 4).copy()
         if rng.random() < self.hflip:
             image = image[:, ::-1]
-            lines[:, [0, 2]] = (w - 1) - lines[:, [0, 2]]
+            lines = flip_lines(lines, w, h, horizontal=True)
         if rng.random() < self.vflip:
             image = image[::-1]
-            lines[:, [1, 3]] = (h - 1) - lines[:, [1, 3]]
+            lines = flip_lines(lines, w, h, horizontal=False)
         if self.rot90 and h == w:
             k = int(rng.integers(0, 4))
-            for _ in range(k):  # 90 degrees counter-clockwise: (x, y) -> (y, w - 1 - x)
+            for _ in range(k):  # 90 degrees counter-clockwise: (x, y) -> (y, w - x)
                 image = np.rot90(image)
-                lines = np.stack([lines[:, 1], (w - 1) - lines[:, 0], lines[:, 3], (w - 1) - lines[:, 2]], 1)
+                lines = np.stack([lines[:, 1], w - lines[:, 0], lines[:, 3], w - lines[:, 2]], 1)
         angle = math.radians(rng.uniform(-self.rotate, self.rotate)) if self.rotate > 0 else 0.0
         zoom = rng.uniform(*self.scale)
         if angle == 0.0 and zoom == 1.0:
             return np.ascontiguousarray(image), clip_lines(lines, w, h, self.min_length)
         return affine(np.ascontiguousarray(image), lines, angle, zoom, rng, self.min_length)
+
+
+def photometric(image: np.ndarray, strength: float, rng: np.random.Generator) -> np.ndarray:
+    """Random brightness, contrast, saturation and gamma (each by up to about ``strength``), then
+    a blur or sensor noise one time in four each; uint8 RGB in, uint8 RGB out. Lines do not move."""
+    a = image.astype(np.float32) / 255.0
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, 2)
+    a = a[..., :3]
+    u = lambda: rng.uniform(1 - strength, 1 + strength)  # noqa: E731
+    grey = a.mean(2, keepdims=True)
+    a = grey + (a - grey) * u()  # saturation
+    a = (a - a.mean()) * u() + a.mean()  # contrast
+    a = np.clip(a * u(), 0, 1) ** u()  # brightness, gamma
+    out = Image.fromarray((a * 255 + 0.5).astype(np.uint8))
+    r = rng.random()
+    if r < 0.25:
+        from PIL import ImageFilter
+
+        out = out.filter(ImageFilter.GaussianBlur(rng.uniform(0.3, 1.2)))
+    elif r < 0.5:
+        noisy = np.asarray(out, np.float32) + rng.normal(0, rng.uniform(1, 6), (out.height, out.width, 3))
+        return noisy.clip(0, 255).round().astype(np.uint8)
+    return np.asarray(out)
 
 
 def affine(image: np.ndarray, lines: np.ndarray, angle: float, zoom: float, rng, min_length: float):
@@ -78,33 +111,32 @@ def affine(image: np.ndarray, lines: np.ndarray, angle: float, zoom: float, rng,
     need = max((abs(c) * w + abs(s) * h) / w, (abs(s) * w + abs(c) * h) / h)
     z = max(zoom, need)
     # Output pixel q maps to source p = R^T (q - o_c) / z + t, with t the source point at the centre.
-    span_x = (w - 1) / 2 * (1 - need / z)
-    span_y = (h - 1) / 2 * (1 - need / z)
-    t = np.array([(w - 1) / 2 + rng.uniform(-span_x, span_x), (h - 1) / 2 + rng.uniform(-span_y, span_y)])
-    oc = np.array([(w - 1) / 2, (h - 1) / 2])
+    span_x = w / 2 * (1 - need / z)
+    span_y = h / 2 * (1 - need / z)
+    t = np.array([w / 2 + rng.uniform(-span_x, span_x), h / 2 + rng.uniform(-span_y, span_y)])
+    oc = np.array([w / 2, h / 2])
     rt = np.array([[c, s], [-s, c]]) / z  # source = rt @ (q - oc) + t
     a, b = rt, t - rt @ oc
-    img = Image.fromarray(image).transform((w, h), Image.AFFINE, _pil_affine(a, b), resample=Image.BILINEAR)
+    # PIL samples output pixel (i, j) at its centre (i + 0.5, j + 0.5) and reads the input at
+    # a @ q + b, both in corner-based coordinates: tplsd's convention (tplsd.lines).
+    coeffs = (a[0, 0], a[0, 1], b[0], a[1, 0], a[1, 1], b[1])
+    img = Image.fromarray(image).transform((w, h), Image.AFFINE, coeffs, resample=Image.BILINEAR)
     inv = np.linalg.inv(a)  # q = inv @ (p - b)
     p = lines.reshape(-1, 2) - b
     q = (p @ inv.T).reshape(-1, 4)
     return np.asarray(img), clip_lines(q, w, h, min_length)
 
 
-def _pil_affine(a, b):
-    """PIL wants, for output pixel (i, j) sampled at its centre (i + 0.5, j + 0.5) in PIL's
-    corner-based coordinates, the input point in the same coordinates. Ours are centre-based."""
-    # src_c = a @ dst_c + b with centre coordinates; corner coordinates add 0.5 to both sides.
-    off = b + 0.5 - a @ np.array([0.5, 0.5])
-    return (a[0, 0], a[0, 1], off[0], a[1, 0], a[1, 1], off[1])
-
-
 def make_sample(image: np.ndarray, lines: np.ndarray, input_size: int, map_size: Optional[int] = None,
-                targets: Optional[Dict[str, float]] = None) -> Dict[str, np.ndarray]:
+                targets: Optional[Dict[str, float]] = None, spec: str = "tplsd", crop: int = 0,
+                rng: Optional[np.random.Generator] = None, min_length: float = 4.0) -> Dict[str, np.ndarray]:
     """Resize to ``input_size`` (aspect ratio ignored, as at inference), preprocess like
-    :class:`tplsd.Detector` and encode the targets on ``map_size`` maps (default: the input size)
-    with the :func:`tplsd.encode` settings ``targets`` (``sigma``, ``window``, ``along_radius``,
-    ``along_weight``; default: the paper's).
+    :class:`tplsd.Detector` with the spec preset ``spec`` (the model's ``cfg.spec``) and encode
+    the targets on ``map_size`` maps (default: the input size) with the :func:`tplsd.encode`
+    settings ``targets`` (``sigma``, ``window``, ``along_radius``, ``along_weight``; default: the
+    paper's). ``crop`` > 0 keeps a random ``crop x crop`` window (drawn from ``rng``, on whole
+    map pixels) of the preprocessed input, its segments clipped to it and dropped when shorter
+    than ``min_length``.
     Returns ``image`` ``(3, S, S)`` float32, ``root``, ``disp``, ``disp_mask``, ``line`` and
     ``lines`` (the segments in input pixels)."""
     h, w = image.shape[:2]
@@ -112,8 +144,14 @@ def make_sample(image: np.ndarray, lines: np.ndarray, input_size: int, map_size:
     s = int(input_size)
     if (w, h) != (s, s):
         lines = rescale_lines(lines, s / w, s / h)
-    x = _core.preprocess(np.ascontiguousarray(image), "tplsd", (s, s))[0]
+    x = _core.preprocess(np.ascontiguousarray(image), spec, (s, s))[0]
     m = map_size or s
+    if crop:  # a window of the input, at the input's pixel scale
+        c, mc = int(crop), int(crop) * m // s
+        x0, y0 = (int(v) * (s // m) for v in (rng or np.random.default_rng()).integers(0, (s - c) // (s // m) + 1, 2))
+        x = np.ascontiguousarray(x[:, y0:y0 + c, x0:x0 + c])
+        lines = clip_lines(lines - np.array([x0, y0, x0, y0], np.float32), c, c, min_length)
+        s, m = c, mc
     t = encode(lines, (s, s), (m, m), **(targets or {}))
     return {"image": x, "root": t["root"], "disp": t["disp"], "disp_mask": t["disp_mask"], "line": t["line"],
             "lines": lines}
@@ -126,16 +164,33 @@ def collate(batch: List[Dict[str, np.ndarray]]) -> Dict[str, object]:
     return out
 
 
-class SynthDataset(torch.utils.data.Dataset):
+class _Samples(torch.utils.data.Dataset):
+    """What the datasets share: augmentation, then :func:`make_sample` with their settings."""
+
+    augment: Optional[Augment] = None
+    spec: str = "tplsd"
+
+    def sample(self, image: np.ndarray, lines: np.ndarray, rng: np.random.Generator) -> Dict[str, np.ndarray]:
+        crop, min_length = 0, 4.0
+        if self.augment is not None:
+            image, lines = self.augment(image, lines, rng)
+            crop, min_length = self.augment.crop, self.augment.min_length
+        return make_sample(image, lines, self.input_size, self.map_size, self.targets, self.spec, crop, rng, min_length)
+
+
+class SynthDataset(_Samples):
     """``length`` rendered scenes per epoch; item ``i`` of epoch ``e`` is scene ``seed + e * length + i``
     (call :meth:`set_epoch`), or scene ``seed + i`` in every epoch when ``fixed`` (a held-out set).
     ``render_size`` is the rendered size (default: the input size); ``map_stride`` the model's
     input-to-output ratio (4 for ``hg``); ``targets`` the encoder settings of :func:`make_sample`;
-    ``split_t_junctions`` as in :func:`tplsd.synth.render`."""
+    ``split_t_junctions`` as in :func:`tplsd.synth.render`; ``spec`` the model's preprocessing
+    preset (:attr:`tplsd.train.models.ModelConfig.spec`)."""
 
     def __init__(self, length: int, input_size: int = 320, *, seed: int = 0, render_size: Optional[int] = None,
                  augment: Optional[Augment] = None, kinds: Optional[Sequence[str]] = None, fixed: bool = False,
-                 map_stride: int = 1, targets: Optional[Dict[str, float]] = None, split_t_junctions: bool = False):
+                 map_stride: int = 1, targets: Optional[Dict[str, float]] = None, split_t_junctions: bool = False,
+                 spec: str = "tplsd"):
+        self.spec = spec
         if length < 1:
             raise ValueError(f"a synthetic dataset needs at least one scene, got length={length}")
         self.length, self.input_size, self.seed = int(length), int(input_size), int(seed)
@@ -163,21 +218,20 @@ class SynthDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int):
         image, lines, _ = self.raw(i)
-        if self.augment is not None:
-            image, lines = self.augment(image, lines, np.random.default_rng([self.scene_seed(i), 1]))
-        return make_sample(image, lines, self.input_size, self.map_size, self.targets)
+        return self.sample(image, lines, np.random.default_rng([self.scene_seed(i), 1]))
 
 
-class LineDataset(torch.utils.data.Dataset):
+class LineDataset(_Samples):
     """Images with line ground truth from ``annotations`` (any layout
     :func:`tplsd.io.load_ground_truth` reads). Images are looked up in ``images`` (default: the
     folder ``images`` beside the JSON file, else the JSON file's folder; for YorkUrban, beside each
     ``.mat``). Lines are scaled from the annotation's ``width``/``height`` to the image read.
-    ``map_stride`` and ``targets`` as in :class:`SynthDataset`."""
+    ``map_stride``, ``targets`` and ``spec`` as in :class:`SynthDataset`."""
 
     def __init__(self, annotations: os.PathLike, images: Optional[os.PathLike] = None, input_size: int = 320, *,
                  augment: Optional[Augment] = None, seed: int = 0, map_stride: int = 1,
-                 targets: Optional[Dict[str, float]] = None):
+                 targets: Optional[Dict[str, float]] = None, spec: str = "tplsd"):
+        self.spec = spec
         path = Path(annotations)
         self.records = load_ground_truth(path)
         if images is not None:
@@ -225,10 +279,51 @@ class LineDataset(torch.utils.data.Dataset):
         return image, lines, r["filename"]
 
     def __getitem__(self, i: int):
+        return self.item(i, [self.seed, self.epoch, int(i)])
+
+    def item(self, i: int, key) -> Dict[str, np.ndarray]:
+        """Sample ``i``, augmented with the random stream of ``key``."""
         image, lines, _ = self.raw(i)
-        if self.augment is not None:
-            image, lines = self.augment(image, lines, np.random.default_rng([self.seed, self.epoch, int(i)]))
-        return make_sample(image, lines, self.input_size, self.map_size, self.targets)
+        return self.sample(image, lines, np.random.default_rng(key))
+
+
+class MixDataset(torch.utils.data.Dataset):
+    """``length`` samples per epoch drawn from several datasets with sampling ``weights``: sample
+    ``i`` of epoch ``e`` takes a source and, from a :class:`LineDataset`, an image at random from the
+    stream ``(seed, e, i)``, so an epoch is the same after a resume; a :class:`SynthDataset` source
+    gives its own item ``i`` (new scenes every epoch). Each source keeps its own augmentation."""
+
+    def __init__(self, sources: Sequence[torch.utils.data.Dataset], weights: Sequence[float], length: int, *,
+                 seed: int = 0):
+        w = np.asarray(weights, np.float64)
+        if len(sources) == 0 or len(w) != len(sources) or not np.all(w >= 0) or w.sum() <= 0:
+            raise ValueError(f"a data mixture needs sources with non-negative weights of positive sum, got {list(w)}")
+        if length < 1:
+            raise ValueError(f"a data mixture needs at least one sample per epoch, got length={length}")
+        self.sources, self.p = list(sources), w / w.sum()
+        self.length, self.seed, self.epoch = int(length), int(seed), 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+        for s in self.sources:
+            s.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return self.length
+
+    def pick(self, i: int) -> Tuple[int, int]:
+        """(source, item) of sample ``i`` in this epoch."""
+        rng = np.random.default_rng([self.seed, self.epoch, int(i), 0x313])
+        k = int(rng.choice(len(self.sources), p=self.p))
+        src = self.sources[k]
+        return k, (int(i) % len(src) if isinstance(src, SynthDataset) else int(rng.integers(len(src))))
+
+    def __getitem__(self, i: int):
+        k, j = self.pick(i)
+        src = self.sources[k]
+        if isinstance(src, LineDataset):
+            return src.item(j, [self.seed, self.epoch, int(i), k])
+        return src[j]
 
 
 class EpochSampler(torch.utils.data.Sampler):

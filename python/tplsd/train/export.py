@@ -25,11 +25,13 @@ class _Outputs(torch.nn.Module):
 
 
 def model_spec(model, family: Optional[str] = None, decode: Optional[dict] = None) -> dict:
-    """The :class:`tplsd.ModelSpec` of a TP-LSD model: TP-LSD preprocessing and decoding, its input
-    size, outputs ``root``, ``disp``, ``line``."""
-    spec = json.loads(_core.spec_json("tplsd"))
+    """The :class:`tplsd.ModelSpec` of a TP-LSD model: the preprocessing it trains with (the
+    ``tplsd`` preset, or ``mobile`` for the MobileNetV2 encoder), TP-LSD decoding, its input size,
+    outputs ``root``, ``disp``, ``line``."""
+    preset = model.cfg.spec
+    spec = json.loads(_core.spec_json(preset))
     s = model.cfg.input_size
-    spec.update(family=family or "tplsd", input_name="image", input_size=[s, s])
+    spec.update(family=family or preset, input_name="image", input_size=[s, s])
     if decode:
         spec["decode"].update(decode)
     return spec

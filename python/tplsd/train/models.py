@@ -139,14 +139,23 @@ class ModelConfig:
     fam: bool = True  # feature attention: line (and root) maps fed back
     mcm: bool = True  # deformable + dilated convs in the root head (else plain 3x3 convs)
     input_size: int = 320
-    arch: str = "unet"  # "unet" (ResNet encoder + decoder) or "hourglass"
+    arch: str = "unet"  # "unet" (ResNet encoder + decoder), "hourglass" or "mobile" (MobileNetV2 encoder)
     stacks: int = 2  # hourglass only
     depth: int = 4  # hourglass only
+    head_stride: int = 2  # mobile only: input pixels per head pixel (2 or 4; outputs are at stride 2)
 
     @property
     def stride(self) -> int:
-        """Input pixels per output-map pixel: 1, except 4 for the hourglass."""
-        return 4 if self.arch == "hourglass" else 1
+        """Input pixels per output-map pixel: 1 for the ResNet U-Nets, 2 for ``mobile`` (as M-LSD),
+        4 for the hourglass."""
+        return {"hourglass": 4, "mobile": 2}.get(self.arch, 1)
+
+    @property
+    def spec(self) -> str:
+        """The preprocessing preset (:class:`tplsd.ModelSpec`) the network is trained and run with:
+        ``mobile`` for the MobileNetV2 encoder (RGB, ``x / 127.5 - 1``, OpenCV area resize, as
+        M-LSD), ``tplsd`` (TP-LSD's) for the others."""
+        return "mobile" if self.arch == "mobile" else "tplsd"
 
 
 VARIANTS: Dict[str, ModelConfig] = {
@@ -156,7 +165,59 @@ VARIANTS: Dict[str, ModelConfig] = {
                       arch="hourglass"),
     "tiny": ModelConfig(widths=[24, 48, 96, 192], blocks=[1, 1, 2, 1], stem=16, decoder=[96, 48, 32], full_res=False,
                         head=32),
+    # M-LSD tiny's real-image-trained MobileNetV2 trunk (features 0-10, stride 16), a U-Net decoder to
+    # stride 4, TP-LSD's heads there, outputs upsampled to half the input size (as M-LSD's). Heads at
+    # stride 2 measured 3x slower through ONNX Runtime (its DeformConv at 160 x 160; MODEL_CARD.md).
+    "mobile": ModelConfig(widths=[], blocks=[], decoder=[64, 48], head=32, arch="mobile", full_res=False,
+                          head_stride=4),
 }
+
+
+class MobileEncoder(nn.Module):
+    """torchvision's MobileNetV2 ``features[0:11]`` with a 4-channel first convolution, as M-LSD
+    tiny has it: RGB normalised as ``x / 127.5 - 1`` plus a channel of ones normalised the same way
+    (a constant ``1 / 127.5 - 1``), which this module appends itself, so the network takes RGB.
+    Returns the skips at strides 2, 4, 8 and 16 (16, 24, 32 and 64 channels)."""
+
+    ONES = 1.0 / 127.5 - 1.0
+    TAPS = (1, 3, 6, 10)  # the last block of each resolution
+
+    def __init__(self):
+        super().__init__()
+        from torchvision.models import mobilenet_v2
+
+        features = mobilenet_v2(weights=None).features[:11]
+        first = features[0][0]
+        features[0][0] = nn.Conv2d(4, first.out_channels, 3, 2, 1, bias=False)
+        self.features = features
+        self.channels = [16, 24, 32, 64]
+
+    def forward(self, x):
+        x = torch.cat([x, torch.full_like(x[:, :1], self.ONES)], 1)
+        out = []
+        for i, block in enumerate(self.features):
+            x = block(x)
+            if i in self.TAPS:
+                out.append(x)
+        return out
+
+
+def load_mobile_encoder(model: "TPLSD", path) -> int:
+    """Load M-LSD tiny's encoder weights (``mlsd_tiny_512_fp32.pth``: keys ``backbone.features.*``
+    in torchvision's MobileNetV2 layout) into a ``mobile`` model; returns how many tensors were
+    loaded. Every encoder tensor must be in the file, with its shape; ``ValueError`` otherwise."""
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
+        state = state["model"]
+    want = model.encoder.features.state_dict()
+    got = {k[len("backbone.features."):]: v for k, v in state.items() if k.startswith("backbone.features.")}
+    missing = [k for k in want if k not in got]
+    wrong = [k for k in want if k in got and got[k].shape != want[k].shape]
+    if missing or wrong:
+        raise ValueError(f"{path}: not M-LSD tiny's MobileNetV2 encoder (missing {missing[:4]}, "
+                         f"shapes differ for {wrong[:4]})")
+    model.encoder.features.load_state_dict({k: got[k] for k in want})
+    return len(want)
 
 
 class Residual(nn.Module):
@@ -215,6 +276,17 @@ class TPLSD(nn.Module):
         if cfg.arch == "hourglass":
             self.encoder, self.decoder = StackedHourglass(cfg.decoder[0], cfg.stacks, cfg.depth), None
             deep = cfg.decoder[0]
+        elif cfg.arch == "mobile":
+            if cfg.head_stride not in (2, 4) or len(cfg.decoder) != 5 - cfg.head_stride // 2 - 1:
+                raise ValueError(f"mobile: head_stride {cfg.head_stride} needs {4 - cfg.head_stride // 2} decoder widths "
+                                 f"(stride 16 to {cfg.head_stride}), got {cfg.decoder}")
+            self.encoder = MobileEncoder()
+            ch = self.encoder.channels  # strides 2, 4, 8, 16
+            blocks, deep = [], ch[3]
+            for i, width in enumerate(cfg.decoder):
+                blocks.append(DecoderBlock(deep, ch[2 - i], width))
+                deep = width
+            self.decoder = nn.ModuleList(blocks)
         elif cfg.arch == "unet":
             self.encoder = Encoder(cfg.widths, cfg.blocks, cfg.stem)
             ch = self.encoder.channels  # [stem, w1, w2, w3, w4]
@@ -224,7 +296,7 @@ class TPLSD(nn.Module):
                 deep = cfg.decoder[i]
             self.decoder = nn.ModuleList(blocks)
         else:
-            raise ValueError(f"unknown arch {cfg.arch!r}; choose 'unet' or 'hourglass'")
+            raise ValueError(f"unknown arch {cfg.arch!r}; choose 'unet', 'hourglass' or 'mobile'")
         c, h = deep, cfg.head
         if cfg.lsb:
             self.line_head = nn.Sequential(conv_bn_relu(c, h), nn.Conv2d(h, 1, 3, 1, 1))
@@ -239,11 +311,19 @@ class TPLSD(nn.Module):
         cd = c + (1 if cfg.fam else 0)
         self.disp_head = nn.Sequential(nn.Sequential(Deformable(cd, h), nn.BatchNorm2d(h), nn.ReLU(inplace=True)),
                                        conv_bn_relu(h, h), conv_bn_relu(h, h), nn.Conv2d(h, 4, 1))
-        self.up_disp = None if cfg.full_res else nn.ConvTranspose2d(4, 4, 2, 2)  # hourglass: maps stay at 1/4
+        # Heads below the output resolution: displacements upsampled by a transposed conv (Lite's),
+        # root and line maps bilinearly. The hourglass's maps stay at 1/4.
+        up = cfg.head_stride // cfg.stride if cfg.arch == "mobile" else 1 if cfg.full_res else 2
+        self.up_disp = None if up == 1 else nn.ConvTranspose2d(4, 4, up, up)
 
     def forward(self, x) -> Dict[str, torch.Tensor]:
         if self.decoder is None:
             y = self.encoder(x)
+        elif self.cfg.arch == "mobile":
+            f = self.encoder(x)
+            y = f[3]
+            for i, block in enumerate(self.decoder):
+                y = block(y, f[2 - i])
         else:
             f = self.encoder(x)
             y = f[4]
@@ -259,7 +339,7 @@ class TPLSD(nn.Module):
             feat = y
         disp = self.disp_head(feat)
         if self.up_disp is not None:
-            size = x.shape[-2:]
+            size = (x.shape[-2] // self.cfg.stride, x.shape[-1] // self.cfg.stride)
             root = F.interpolate(root, size=size, mode="bilinear", align_corners=True)
             line = F.interpolate(line, size=size, mode="bilinear", align_corners=True) if line is not None else None
             disp = self.up_disp(disp)
@@ -269,8 +349,8 @@ class TPLSD(nn.Module):
 
 
 def create_model(name: str = "tiny", **overrides) -> TPLSD:
-    """A TP-LSD network: ``res34``, ``lite``, ``hg`` or ``tiny``; keywords override :class:`ModelConfig`
-    fields (``lsb=False``, ``fam=False``, ``mcm=False`` for the ablations)."""
+    """A TP-LSD network: ``res34``, ``lite``, ``hg``, ``tiny`` or ``mobile``; keywords override
+    :class:`ModelConfig` fields (``lsb=False``, ``fam=False``, ``mcm=False`` for the ablations)."""
     if name not in VARIANTS:
         raise ValueError(f"unknown model {name!r}; choose from {sorted(VARIANTS)}")
     cfg = ModelConfig(**{**asdict(VARIANTS[name]), **overrides})

@@ -31,7 +31,7 @@ import torch
 
 from .. import metrics as M
 from ..decoding import decode_batch
-from .data import Augment, EpochSampler, LineDataset, SynthDataset, collate
+from .data import Augment, EpochSampler, LineDataset, MixDataset, SynthDataset, collate
 from .export import freeze_batchnorms, load_onnx_weights
 from .losses import tplsd_loss
 from .models import create_model
@@ -45,7 +45,10 @@ from . import CONFIG_DIR, list_configs
 
 #: Every setting and its default; a config file overrides some of them.
 DEFAULTS: Dict[str, Dict[str, Any]] = {
-    "model": {"name": "tiny", "input_size": 320, "options": {}, "init": ""},  # init: a checkpoint to fine-tune
+    # init: a checkpoint or exported ONNX file to fine-tune; encoder_init: M-LSD tiny's .pth for a
+    # `mobile` network's encoder (REFERENCE 2b), with its batch norms frozen if freeze_encoder_bn
+    "model": {"name": "tiny", "input_size": 320, "options": {}, "init": "", "encoder_init": "",
+              "freeze_encoder_bn": False},
     "data": {
         "train": "synth",  # "synth", or annotations readable by tplsd.io.load_ground_truth
         "train_images": "",  # image folder for the annotations (default: beside them)
@@ -56,8 +59,14 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
         "val_images": "",
         "val_length": 100,  # held-out synthetic scenes (seeds from val_seed on)
         "val_seed": 1_000_000_000,
+        # A mixture instead of `train`: a list of {source = "synth" or annotations, images = folder,
+        # weight = sampling weight, augment = {...} overriding [augment] for that source}; mix_length
+        # samples per epoch
+        "mix": [],
+        "mix_length": 2000,
     },
-    "augment": {"hflip": 0.5, "vflip": 0.5, "rot90": False, "rotate": 0.0, "scale": [1.0, 1.0], "min_length": 4.0},
+    "augment": {"hflip": 0.5, "vflip": 0.5, "rot90": False, "rotate": 0.0, "scale": [1.0, 1.0], "min_length": 4.0,
+                "photometric": 0.0, "crop": 0},
     "optim": {"lr": 1e-3, "weight_decay": 0.0, "epochs": 400, "milestones": [150, 250, 350], "gamma": 0.1,
               "batch_size": 8, "grad_clip": 0.0},
     "loss": {"root": 50.0, "disp": 1.0, "line": 20.0},
@@ -177,18 +186,42 @@ def init_weights(model: torch.nn.Module, path: os.PathLike) -> List[str]:
     return list(ckpt.get("frozen_bn", []))
 
 
-def _dataset(cfg, which: str, seed: int, stride: int):
+def _augment(cfg, overrides=None) -> Augment:
+    a = {**cfg["augment"], **(overrides or {})}
+    unknown = sorted(set(a) - set(DEFAULTS["augment"]))
+    if unknown:
+        raise ValueError(f"data.mix: unknown augment setting {unknown[0]!r}; known: {', '.join(DEFAULTS['augment'])}")
+    return Augment(**{**a, "scale": tuple(a["scale"])})
+
+
+def _dataset(cfg, which: str, seed: int, stride: int, spec: str = "tplsd"):
     d, size = cfg["data"], int(cfg["model"]["input_size"])
     source, t = d[which], cfg["targets"]
-    aug = Augment(**{**cfg["augment"], "scale": tuple(cfg["augment"]["scale"])}) if which == "train" else None
     render, split = int(d["render_size"]) or None, bool(d["synth_split_t_junctions"])
+    if which == "train" and d["mix"]:
+        sources, weights = [], []
+        for k, m in enumerate(d["mix"]):
+            if not isinstance(m, dict) or "source" not in m or set(m) - {"source", "images", "weight", "augment"}:
+                raise ValueError(f"data.mix[{k}] = {m!r}: expected {{source = ..., images = ..., weight = ..., "
+                                 "augment = {...}}")
+            aug = _augment(cfg, m.get("augment"))
+            if m["source"] == "synth":
+                sources.append(SynthDataset(int(d["mix_length"]), size, seed=seed, render_size=render, augment=aug,
+                                            map_stride=stride, targets=t, split_t_junctions=split, spec=spec))
+            else:
+                sources.append(LineDataset(m["source"], m.get("images") or None, size, augment=aug, seed=seed,
+                                           map_stride=stride, targets=t, spec=spec))
+            weights.append(float(m.get("weight", 1.0)))
+        return MixDataset(sources, weights, int(d["mix_length"]), seed=seed)
+    aug = _augment(cfg) if which == "train" else None
     if source == "synth":
         if which == "train":
             return SynthDataset(int(d["synth_length"]), size, seed=seed, render_size=render, augment=aug, map_stride=stride,
-                                targets=t, split_t_junctions=split)
+                                targets=t, split_t_junctions=split, spec=spec)
         return SynthDataset(int(d["val_length"]), size, seed=int(d["val_seed"]), fixed=True, render_size=render,
-                            map_stride=stride, targets=t, split_t_junctions=split)
-    return LineDataset(source, d[f"{which}_images"] or None, size, augment=aug, seed=seed, map_stride=stride, targets=t)
+                            map_stride=stride, targets=t, split_t_junctions=split, spec=spec)
+    return LineDataset(source, d[f"{which}_images"] or None, size, augment=aug, seed=seed, map_stride=stride, targets=t,
+                       spec=spec)
 
 
 def validate(model, dataset, device, cfg, batch_size: int = 8, progress: bool = False,
@@ -227,7 +260,7 @@ def calibrate_threshold(model, cfg: Dict[str, Any], progress: bool = True) -> fl
     (a decoding default for an exported model that does not look at any test data)."""
     if not cfg["data"]["val"]:
         raise ValueError("the checkpoint's config has no validation set (data.val) to calibrate on")
-    ds = _dataset(cfg, "val", int(cfg["run"]["seed"]), model.cfg.stride)
+    ds = _dataset(cfg, "val", int(cfg["run"]["seed"]), model.cfg.stride, model.cfg.spec)
     c = validate(model, ds, torch.device("cpu"), cfg, progress=progress, full=True)["curves"]["sAP10"]
     p, r, score = (np.asarray(c[k], np.float64) for k in ("precision", "recall", "score"))
     if len(score) == 0:
@@ -333,13 +366,21 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
         frozen = init_weights(model, cfg["model"]["init"])
     else:
         frozen = []
+    if resume is None and cfg["model"]["encoder_init"]:
+        from .models import load_mobile_encoder
+
+        if model.cfg.arch != "mobile":
+            raise ValueError(f"model.encoder_init needs a 'mobile' network, not {cfg['model']['name']!r}")
+        load_mobile_encoder(model, cfg["model"]["encoder_init"])
+        if cfg["model"]["freeze_encoder_bn"]:
+            frozen += [f"encoder.{n}" for n, m in model.encoder.named_modules() if isinstance(m, torch.nn.BatchNorm2d)]
     freeze_batchnorms(model, frozen)  # folded ones from an ONNX init: their statistics are not real
     net = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local] if cuda else None)
 
-    train_set = _dataset(cfg, "train", seed, model.cfg.stride)
-    val_set = _dataset(cfg, "val", seed, model.cfg.stride) if cfg["data"]["val"] and main else None
+    train_set = _dataset(cfg, "train", seed, model.cfg.stride, model.cfg.spec)
+    val_set = _dataset(cfg, "val", seed, model.cfg.stride, model.cfg.spec) if cfg["data"]["val"] and main else None
     bs = int(cfg["optim"]["batch_size"])
     sampler = EpochSampler(len(train_set), seed=seed, rank=rank, world=world)
     batches = len(train_set) // world // bs

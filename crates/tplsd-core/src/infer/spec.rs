@@ -143,13 +143,26 @@ impl ModelSpec {
         }
     }
 
-    /// A built-in preset by name (`"tplsd"`, `"mlsd"`).
+    /// tplsd's `mobile` networks (on M-LSD tiny's MobileNetV2 encoder): RGB, NCHW, `x / 127.5 - 1`,
+    /// OpenCV area resize as M-LSD, outputs `root`, `disp`, `line`, TP-LSD decoding.
+    pub fn mobile() -> Self {
+        ModelSpec {
+            family: "mobile".into(),
+            color: Color::Rgb,
+            normalize: Normalize::MeanStd { mean: [0.5; 3], std: [0.5; 3] },
+            resize: Resize::Area,
+            ..Self::tplsd()
+        }
+    }
+
+    /// A built-in preset by name (`"tplsd"`, `"mlsd"`, `"mobile"`).
     pub fn preset(name: &str) -> Result<Self> {
         match name {
             "tplsd" => Ok(Self::tplsd()),
             "mlsd" => Ok(Self::mlsd()),
+            "mobile" => Ok(Self::mobile()),
             other => Err(Error::InvalidValue(format!(
-                "unknown model spec preset {other:?}; expected \"tplsd\", \"mlsd\" or a JSON file"
+                "unknown model spec preset {other:?}; expected \"tplsd\", \"mlsd\", \"mobile\" or a JSON file"
             ))),
         }
     }
@@ -170,7 +183,7 @@ impl ModelSpec {
         let path = Path::new(s);
         if !path.exists() {
             return Err(Error::InvalidValue(format!(
-                "{s:?} is neither a spec preset (\"tplsd\", \"mlsd\") nor an existing JSON file"
+                "{s:?} is neither a spec preset (\"tplsd\", \"mlsd\", \"mobile\") nor an existing JSON file"
             )));
         }
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
@@ -194,7 +207,7 @@ mod tests {
 
     #[test]
     fn json_round_trip_and_errors() {
-        for spec in [ModelSpec::tplsd(), ModelSpec::mlsd()] {
+        for spec in [ModelSpec::tplsd(), ModelSpec::mlsd(), ModelSpec::mobile()] {
             assert_eq!(ModelSpec::from_json(&spec.to_json(), Path::new("x.json")).unwrap(), spec);
         }
         let e = ModelSpec::from_json("{\"family\": 3}", Path::new("bad.json")).unwrap_err();

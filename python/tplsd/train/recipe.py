@@ -1,0 +1,184 @@
+"""A model's whole training in one file: teacher labels, training stages, export.
+
+``tplsd train --recipe default --shared ../shared`` runs ``recipes/default.toml`` into ``--out``
+(default ``runs/<recipe>``); run the same command again to resume, wherever it stopped. Steps:
+
+1. ``[label]``: the teacher labels the photos (``tplsd label``), once, into ``OUT/labels.json``;
+   a fraction of them, chosen by file name, is held out as ``OUT/labels-val.json`` (the validation
+   split that picks the best checkpoint and the decoding threshold), the rest is
+   ``OUT/labels-train.json``.
+2. ``[[stage]]``: each stage is a ``tplsd train`` config (the tables of :data:`trainer.DEFAULTS`)
+   trained into ``OUT/<name>``, resumed from ``OUT/<name>/last.pt`` when it exists. A stage with
+   ``init = "previous"`` starts from the previous stage's last weights.
+3. ``[export]``: the last stage's ``last.pt`` exported to ``OUT/model.onnx`` (or ``--export
+   PATH``) with the decoding settings of ``[export.decode]`` and, with ``calibrate = true``, the
+   threshold at the best sF10 on the validation split.
+
+Strings may name ``{shared}`` (``--shared``), ``{out}``, ``{photos}`` (``label.images``),
+``{labels_train}`` and ``{labels_val}``.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from . import list_recipes
+
+RECIPE_DIR = Path(__file__).parent / "recipes"
+
+
+def load_recipe(name_or_path: str, **places: str) -> Dict[str, Any]:
+    """A recipe (bundled name or TOML path) with its ``{place}`` strings filled from ``places``."""
+    path = Path(name_or_path)
+    if not path.exists() and (RECIPE_DIR / f"{name_or_path}.toml").exists():
+        path = RECIPE_DIR / f"{name_or_path}.toml"
+    if not path.exists():
+        raise FileNotFoundError(f"recipe {name_or_path!r} is neither a file nor a bundled recipe "
+                                f"({', '.join(list_recipes())})")
+    try:
+        recipe = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{path}: invalid TOML: {e}") from None
+    unknown = sorted(set(recipe) - {"label", "stage", "export"})
+    if unknown or not recipe.get("stage"):
+        raise ValueError(f"{path}: a recipe has [label], [[stage]] (at least one) and [export]"
+                         + (f"; unknown table {unknown[0]!r}" if unknown else ""))
+    if "images" in recipe.get("label", {}):
+        places.setdefault("photos", str(recipe["label"]["images"]).format(**places))
+    return _fill(recipe, places, str(path))
+
+
+def _fill(node, places: Dict[str, str], where: str):
+    if isinstance(node, dict):
+        return {k: _fill(v, places, where) for k, v in node.items()}
+    if isinstance(node, list):
+        return [_fill(v, places, where) for v in node]
+    if isinstance(node, str):
+        try:
+            return node.format(**places)
+        except KeyError as e:
+            raise ValueError(f"{where}: unknown place {e.args[0]!r} in {node!r}; known: {', '.join(places)}") from None
+    return node
+
+
+def split_by_name(records: List[Dict[str, Any]], val_fraction: float):
+    """(train, val): a record is held out when the hash of its file name falls below
+    ``val_fraction``, so the split depends on the files alone, not on their order or number."""
+    def held(r):
+        h = int.from_bytes(hashlib.sha1(r["filename"].encode()).digest()[:8], "big") / 2.0 ** 64
+        return h < val_fraction
+
+    return [r for r in records if not held(r)], [r for r in records if held(r)]
+
+
+def run_label(recipe: Dict[str, Any], out: Path, progress: bool = True) -> None:
+    """Step 1: labels.json, labels-train.json and labels-val.json in ``out``, unless already there."""
+    lab = recipe["label"]
+    train_path, val_path = out / "labels-train.json", out / "labels-val.json"
+    if train_path.exists() and val_path.exists():
+        return
+    from ..cli import _expand
+    from ..detector import Detector, label_images
+
+    all_path = out / "labels.json"
+    if all_path.exists():  # labelled before (or by `tplsd label` with the same settings): split only
+        records = json.loads(all_path.read_text())
+    else:
+        images = _expand([lab["images"]], recursive=True)
+        if not images:
+            raise ValueError(f"label.images = {lab['images']!r}: no images found")
+        det = Detector(lab["model"], lab.get("spec"), threads=int(lab.get("threads", 0)),
+                       threshold=float(lab["threshold"]), min_length=float(lab["min_length"]))
+        records, failed = label_images(det, images, lab["images"], progress=progress)
+        if failed:
+            print(f"tplsd train --recipe: {len(failed)} unreadable images skipped: "
+                  + ", ".join(map(str, failed[:10])), file=sys.stderr)
+    train, val = split_by_name(records, float(lab["val_fraction"]))
+    for path, recs in ((all_path, records), (train_path, train), (val_path, val)):
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(recs))
+        os.replace(tmp, path)
+    print(f"labelled {len(records)} images: {len(train)} for training, {len(val)} for validation", file=sys.stderr)
+
+
+def stage_config(recipe: Dict[str, Any], k: int, out: Path) -> Dict[str, Any]:
+    """The full training config of stage ``k``."""
+    from .trainer import DEFAULTS, _merge
+
+    st = recipe["stage"][k]
+    cfg = copy.deepcopy(DEFAULTS)
+    _merge(cfg, st.get("config", {}), f"recipe stage {st.get('name', k)!r}")
+    if st.get("init") == "previous":
+        if k == 0:
+            raise ValueError("the first recipe stage has no previous stage to start from")
+        cfg["model"]["init"] = str(out / recipe["stage"][k - 1]["name"] / "last.pt")
+    return cfg
+
+
+def run(name_or_path: str, shared: str, out: Optional[str] = None, export: Optional[str] = None,
+        overrides=(), progress: bool = True) -> Path:
+    """Run (or resume) a recipe; returns the exported ONNX file."""
+    from .trainer import _merge, load_config, train
+
+    out_dir = Path(out or f"runs/{Path(name_or_path).stem}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    places = {"shared": shared, "out": str(out_dir), "labels_train": str(out_dir / "labels-train.json"),
+              "labels_val": str(out_dir / "labels-val.json")}
+    recipe = load_recipe(name_or_path, **places)
+    if "label" in recipe:
+        run_label(recipe, out_dir, progress)
+    extra = load_config(None, overrides)  # --set: applies to every stage (run.*, say)
+    for k, st in enumerate(recipe["stage"]):
+        cfg = stage_config(recipe, k, out_dir)
+        for item in overrides:
+            section, _, key = item.partition("=")[0].partition(".")
+            _merge(cfg, {section: {key: extra[section][key]}}, f"--set {item}")
+        stage_dir = out_dir / st["name"]
+        if (stage_dir / "done").exists():
+            continue
+        last = stage_dir / "last.pt"
+        print(f"recipe stage {k + 1}/{len(recipe['stage'])}: {st['name']}", file=sys.stderr)
+        train(cfg, stage_dir, last if last.exists() else None, progress=progress)
+        if not _finished(last, cfg):
+            raise SystemExit(f"stage {st['name']!r} stopped early (run.max_steps); run the same command to resume")
+        (stage_dir / "done").write_text("")
+    return run_export(recipe, out_dir, export)
+
+
+def _finished(last: Path, cfg: Dict[str, Any]) -> bool:
+    from .trainer import read_checkpoint
+
+    ckpt = read_checkpoint(last)
+    return ckpt["epoch"] >= int(cfg["optim"]["epochs"]) and ckpt["batch"] == 0
+
+
+def run_export(recipe: Dict[str, Any], out_dir: Path, export: Optional[str] = None) -> Path:
+    """Step 3: the last stage's weights as an ONNX model with the recipe's decoding."""
+    from .export import export_onnx
+    from .trainer import calibrate_threshold, load_checkpoint
+
+    ex = recipe.get("export", {})
+    model, cfg = load_checkpoint(out_dir / recipe["stage"][-1]["name"] / "last.pt")
+    decode = dict(ex.get("decode", {}))
+    cfg["decode"].update({k: v for k, v in decode.items() if k in cfg["decode"]})
+    if ex.get("calibrate"):
+        decode["threshold"] = calibrate_threshold(model, cfg)
+        print(f"calibrated threshold {decode['threshold']:.4f} (best sF10 on the validation split)", file=sys.stderr)
+    if ex.get("input_size"):
+        model.cfg.input_size = int(ex["input_size"])
+    path = Path(export or ex.get("output") or out_dir / "model.onnx")
+    spec = export_onnx(model, path, family=ex.get("family"), decode=decode)
+    (out_dir / "export.json").write_text(json.dumps({"output": str(path), "spec": spec}, indent=1))
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)", file=sys.stderr)
+    return path
