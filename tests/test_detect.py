@@ -8,6 +8,7 @@ import pytest
 from PIL import Image
 
 import tplsd
+from conftest import require
 from tplsd.cli import main as cli
 
 
@@ -206,3 +207,44 @@ def test_without_a_packaged_model_the_error_says_what_to_do(tmp_path, capsys, wi
     assert "--model" in capsys.readouterr().err
     with pytest.raises(tplsd.ModelError, match="model=PATH.onnx"):
         tplsd.detect(images(wireframe)[0])
+
+
+def mlsd_own_pipeline(model_path, image, size=512, score_thr=0.1, dist_thr=20.0):
+    """M-LSD's demo pipeline, written out: cv2.resize with INTER_AREA, a channel of ones, the
+    `_decoded` model (its own top-200 peaks), then its threshold, length filter and scaling."""
+    import cv2
+    import onnxruntime as ort
+
+    h, w = image.shape[:2]
+    x = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA).astype(np.float32)
+    x = np.concatenate([x, np.ones((size, size, 1), np.float32)], -1)[None]
+    sess = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+    outs = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, {sess.get_inputs()[0].name: x})))
+    pts, scores, vmap = outs["Identity"][0].astype(int), outs["Identity_1"][0], outs["Identity_2"][0]
+    out = []
+    for (y, xx), s in zip(pts, scores):
+        d = vmap[y, xx]
+        if s > score_thr and np.hypot(d[0] - d[2], d[1] - d[3]) > dist_thr:
+            out.append([xx + d[0], y + d[1], xx + d[2], y + d[3]])
+    lines = 2 * np.array(out, np.float64).reshape(-1, 4)
+    return lines * [w / size, h / size, w / size, h / size]
+
+
+def test_mlsd_parity_with_its_own_pipeline(mlsd_dir, wireframe):
+    """tplsd's Detector on M-LSD tiny 512 (clip=False) gives M-LSD's own segments: the resize is
+    OpenCV's, bit for bit, so the whole pipeline matches (issue target: >= 99% within 0.5 px on
+    average, >= 97% on every image; measured: 100% on all 49)."""
+    require("cv2")
+    det = tplsd.Detector(mlsd_dir / "mlsd_tiny_512_maps.onnx", spec="mlsd")
+    shares = []
+    for path in images(wireframe):
+        rgb = np.asarray(Image.open(path).convert("RGB"))
+        ref = mlsd_own_pipeline(mlsd_dir / "mlsd_tiny_512_decoded.onnx", rgb)
+        got = det(path, clip=False).lines.astype(np.float64)
+        assert len(ref) > 0
+        hit = [len(got) > 0 and min(np.abs(got - r).max(1).min(), np.abs(got - r[[2, 3, 0, 1]]).max(1).min()) <= 0.5
+               for r in ref]
+        shares.append(np.mean(hit))
+        assert len(got) == len(ref), path.name
+    print(f"M-LSD parity: mean {np.mean(shares):.4f}, worst {np.min(shares):.4f} of segments within 0.5 px")
+    assert np.mean(shares) >= 0.99 and np.min(shares) >= 0.97, shares

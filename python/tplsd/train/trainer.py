@@ -67,8 +67,9 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
     },
     "augment": {"hflip": 0.5, "vflip": 0.5, "rot90": False, "rotate": 0.0, "scale": [1.0, 1.0], "min_length": 4.0,
                 "photometric": 0.0, "crop": 0},
+    # encoder_lr_scale: the encoder's learning rate relative to lr (a pretrained encoder learns slower)
     "optim": {"lr": 1e-3, "weight_decay": 0.0, "epochs": 400, "milestones": [150, 250, 350], "gamma": 0.1,
-              "batch_size": 8, "grad_clip": 0.0},
+              "batch_size": 8, "grad_clip": 0.0, "encoder_lr_scale": 1.0},
     "loss": {"root": 50.0, "disp": 1.0, "line": 20.0},
     # tplsd.encode's settings; along_radius > 0 adds displacement targets near every segment
     "targets": {"sigma": 1.0, "window": 5, "along_radius": 0.0, "along_weight": 1.0},
@@ -344,7 +345,13 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
         (out / "config.toml").write_text(dump_config(cfg))
 
     model = build_model(cfg).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=float(cfg["optim"]["lr"]), weight_decay=float(cfg["optim"]["weight_decay"]))
+    lr, enc_scale = float(cfg["optim"]["lr"]), float(cfg["optim"]["encoder_lr_scale"])
+    enc = [p for n, p in model.named_parameters() if n.startswith("encoder.")]
+    rest = [p for n, p in model.named_parameters() if not n.startswith("encoder.")]
+    groups = [{"params": rest}] + ([{"params": enc, "lr": lr * enc_scale}] if enc_scale != 1.0 else [])
+    if enc_scale == 1.0:
+        groups[0]["params"] = list(model.parameters())
+    opt = torch.optim.Adam(groups, lr=lr, weight_decay=float(cfg["optim"]["weight_decay"]))
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, list(cfg["optim"]["milestones"]), float(cfg["optim"]["gamma"]))
     amp = bool(run["amp"]) and cuda
     scaler = torch.amp.GradScaler("cuda", enabled=amp)

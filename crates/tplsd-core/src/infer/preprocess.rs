@@ -11,39 +11,185 @@ struct Taps {
     weights: Vec<Vec<f32>>,
 }
 
-fn bilinear_taps(src: usize, dst: usize) -> Taps {
-    let scale = src as f64 / dst as f64;
+/// OpenCV's two-tap coefficients along one axis (`cv::resize`, INTER_LINEAR, and INTER_AREA's
+/// linear fallback when an axis grows): for each output index, the first source index (which may
+/// lie outside `0..src`; rows are clamped when read) and the weight `f` of the second tap, in f32
+/// as OpenCV computes them. `clamp` applies OpenCV's horizontal rule: an index before the first
+/// or at/after the last pixel moves onto it with `f = 0`.
+fn cv_linear(src: usize, dst: usize, area: bool, clamp: bool) -> Vec<(isize, f32)> {
+    let inv = dst as f64 / src as f64;
+    let scale = 1.0 / inv;
+    (0..dst)
+        .map(|d| {
+            let (mut sx, mut fx) = if area {
+                let sx = (d as f64 * scale).floor() as isize;
+                let fx = ((d + 1) as f64 - (sx + 1) as f64 * inv) as f32;
+                (sx, if fx <= 0.0 { 0.0 } else { fx - fx.floor() })
+            } else {
+                let fx = ((d as f64 + 0.5) * scale - 0.5) as f32;
+                let sx = fx.floor();
+                (sx as isize, fx - sx)
+            };
+            if clamp && sx < 0 {
+                (sx, fx) = (0, 0.0);
+            }
+            if clamp && sx >= src as isize - 1 {
+                (sx, fx) = (src as isize - 1, 0.0);
+            }
+            (sx, fx)
+        })
+        .collect()
+}
+
+/// OpenCV's area weights along one axis when it shrinks (`computeResizeAreaTab`): for each
+/// output index, `(first source index, weights)` in f32.
+fn cv_area(src: usize, dst: usize) -> Taps {
+    let scale = 1.0 / (dst as f64 / src as f64);
     let mut t = Taps { start: Vec::with_capacity(dst), weights: Vec::with_capacity(dst) };
     for d in 0..dst {
-        let x = ((d as f64 + 0.5) * scale - 0.5).clamp(0.0, (src - 1) as f64);
-        let x0 = x.floor() as usize;
-        let f = (x - x0 as f64) as f32;
-        if x0 + 1 < src && f > 0.0 {
-            t.start.push(x0);
-            t.weights.push(vec![1.0 - f, f]);
-        } else {
-            t.start.push(x0);
+        let (f1, f2) = (d as f64 * scale, d as f64 * scale + scale);
+        let cell = scale.min(src as f64 - f1);
+        let s2 = (f2.floor() as usize).min(src - 1);
+        let s1 = (f1.ceil() as usize).min(s2);
+        let mut w = Vec::new();
+        let mut first = s1;
+        if s1 as f64 - f1 > 1e-3 {
+            first = s1 - 1;
+            w.push(((s1 as f64 - f1) / cell) as f32);
+        }
+        w.extend((s1..s2).map(|_| (1.0 / cell) as f32));
+        if f2 - s2 as f64 > 1e-3 {
+            w.push(((f2 - s2 as f64).min(1.0).min(cell) / cell) as f32);
+        }
+        t.start.push(first);
+        t.weights.push(w);
+    }
+    t
+}
+
+/// Whether OpenCV's INTER_AREA averages (both axes shrink or keep their size) rather than
+/// falling back to its linear path.
+fn area_shrinks([w, h]: [usize; 2], [dw, dh]: [usize; 2]) -> bool {
+    dw <= w && dh <= h
+}
+
+/// Float taps (16-bit and float images): OpenCV's sampling positions and weights, without its
+/// fixed-point rounding.
+fn float_taps(src: usize, dst: usize, method: Resize, shrink: bool, vertical: bool) -> Taps {
+    if method == Resize::Area && shrink {
+        return cv_area(src, dst);
+    }
+    let mut t = Taps { start: Vec::with_capacity(dst), weights: Vec::with_capacity(dst) };
+    for (sx, f) in cv_linear(src, dst, method == Resize::Area, !vertical) {
+        let (a, b) = (sx.clamp(0, src as isize - 1) as usize, (sx + 1).clamp(0, src as isize - 1) as usize);
+        if a == b || f == 0.0 {
+            t.start.push(if f == 0.0 { a } else { b });
             t.weights.push(vec![1.0]);
+        } else {
+            t.start.push(a);
+            t.weights.push(vec![1.0 - f, f]);
         }
     }
     t
 }
 
-fn area_taps(src: usize, dst: usize) -> Taps {
-    if dst >= src {
-        return bilinear_taps(src, dst);
+/// `cv2.resize` of an 8-bit image with `ch` interleaved channels to `dw x dh`, bit-exact:
+/// INTER_LINEAR (`Resize::Bilinear`) and INTER_AREA (`Resize::Area`: area averaging when
+/// shrinking, with OpenCV's integer-scale fast path, else its linear path with INTER_AREA's
+/// coefficients). The linear paths use OpenCV's 11-bit fixed-point weights and the rounding of
+/// its vectorised vertical pass. Checked against opencv-python-headless in tests/test_resize.py.
+pub fn resize_u8(src: &[u8], [w, h, ch]: [usize; 3], [dw, dh]: [usize; 2], method: Resize) -> Vec<u8> {
+    if method == Resize::Area && area_shrinks([w, h], [dw, dh]) {
+        return area_u8(src, [w, h, ch], [dw, dh]);
     }
-    let scale = src as f64 / dst as f64;
-    let mut t = Taps { start: Vec::with_capacity(dst), weights: Vec::with_capacity(dst) };
-    for d in 0..dst {
-        let (a, b) = (d as f64 * scale, ((d + 1) as f64 * scale).min(src as f64));
-        let first = a.floor() as usize;
-        let last = (b.ceil() as usize).min(src);
-        let w: Vec<f32> = (first..last).map(|i| ((b.min(i as f64 + 1.0) - a.max(i as f64)) / scale) as f32).collect();
-        t.start.push(first);
-        t.weights.push(w);
+    let area = method == Resize::Area;
+    let fixed = |f: f32| [((1.0 - f) * 2048.0).round_ties_even() as i32, (f * 2048.0).round_ties_even() as i32];
+    let xs: Vec<(usize, usize, [i32; 2])> = cv_linear(w, dw, area, true)
+        .into_iter()
+        .map(|(sx, f)| (sx as usize, (sx as usize + 1).min(w - 1), fixed(f)))
+        .collect();
+    let ys: Vec<(usize, usize, [i32; 2])> = cv_linear(h, dh, area, false)
+        .into_iter()
+        .map(|(sy, f)| {
+            let row = |i: isize| i.clamp(0, h as isize - 1) as usize;
+            (row(sy), row(sy + 1), fixed(f))
+        })
+        .collect();
+    // Horizontal pass: exact integer sums, one buffer row per source row.
+    let mut rows = vec![0i32; h * dw * ch];
+    for y in 0..h {
+        let s = &src[y * w * ch..][..w * ch];
+        for (x, &(a, b, [wa, wb])) in xs.iter().enumerate() {
+            for c in 0..ch {
+                rows[(y * dw + x) * ch + c] = s[a * ch + c] as i32 * wa + s[b * ch + c] as i32 * wb;
+            }
+        }
     }
-    t
+    // Vertical pass as OpenCV's SIMD kernel rounds it: ((S0 >> 4) * b0 >> 16) + ((S1 >> 4) * b1 >> 16),
+    // then (v + 2) >> 2.
+    let mut out = vec![0u8; dh * dw * ch];
+    for (y, &(a, b, [wa, wb])) in ys.iter().enumerate() {
+        let (r0, r1) = (&rows[a * dw * ch..][..dw * ch], &rows[b * dw * ch..][..dw * ch]);
+        for ((o, &s0), &s1) in out[y * dw * ch..][..dw * ch].iter_mut().zip(r0).zip(r1) {
+            let v = (((s0 >> 4) * wa) >> 16) + (((s1 >> 4) * wb) >> 16);
+            *o = ((v + 2) >> 2).clamp(0, 255) as u8;
+        }
+    }
+    out
+}
+
+/// OpenCV's INTER_AREA shrink of an 8-bit image (`resizeAreaFast_` for integer scales,
+/// `resizeArea_` otherwise, with its f32 sums and round-half-to-even).
+fn area_u8(src: &[u8], [w, h, ch]: [usize; 3], [dw, dh]: [usize; 2]) -> Vec<u8> {
+    let (sx, sy) = (1.0 / (dw as f64 / w as f64), 1.0 / (dh as f64 / h as f64));
+    let (ix, iy) = (sx.round(), sy.round());
+    let mut out = vec![0u8; dh * dw * ch];
+    if (sx - ix).abs() < f64::EPSILON && (sy - iy).abs() < f64::EPSILON {
+        let (kx, ky) = (ix as usize, iy as usize);
+        let inv = 1.0f32 / (kx * ky) as f32;
+        for y in 0..dh {
+            for x in 0..dw {
+                for c in 0..ch {
+                    let mut sum = 0i32;
+                    for j in 0..ky {
+                        for i in 0..kx {
+                            sum += src[((y * ky + j) * w + x * kx + i) * ch + c] as i32;
+                        }
+                    }
+                    out[(y * dw + x) * ch + c] = if kx == 2 && ky == 2 {
+                        ((sum + 2) >> 2) as u8 // the SIMD kernel of the 2 x 2 case
+                    } else {
+                        (sum as f32 * inv).round_ties_even().clamp(0.0, 255.0) as u8
+                    };
+                }
+            }
+        }
+        return out;
+    }
+    let (tx, ty) = (cv_area(w, dw), cv_area(h, dh));
+    let mut buf = vec![0f32; dw * ch];
+    let mut sum = vec![0f32; dw * ch];
+    for y in 0..dh {
+        sum.fill(0.0);
+        for (j, &beta) in ty.weights[y].iter().enumerate() {
+            let s = &src[(ty.start[y] + j) * w * ch..][..w * ch];
+            buf.fill(0.0);
+            for x in 0..dw {
+                for (i, &alpha) in tx.weights[x].iter().enumerate() {
+                    for c in 0..ch {
+                        buf[x * ch + c] += s[(tx.start[x] + i) * ch + c] as f32 * alpha;
+                    }
+                }
+            }
+            for (o, b) in sum.iter_mut().zip(&buf) {
+                *o += beta * b;
+            }
+        }
+        for (o, v) in out[y * dw * ch..][..dw * ch].iter_mut().zip(&sum) {
+            *o = v.round_ties_even().clamp(0.0, 255.0) as u8;
+        }
+    }
+    out
 }
 
 /// Resamples an interleaved image with `ch` channels (the first three, or one replicated, are
@@ -55,11 +201,8 @@ fn resample<T: Copy>(
     method: Resize,
     conv: impl Fn(T) -> f32,
 ) -> Vec<f32> {
-    let taps = |s, d| match method {
-        Resize::Bilinear => bilinear_taps(s, d),
-        Resize::Area => area_taps(s, d),
-    };
-    let (tx, ty) = (taps(w, dw), taps(h, dh));
+    let shrink = area_shrinks([w, h], [dw, dh]);
+    let (tx, ty) = (float_taps(w, dw, method, shrink, false), float_taps(h, dh, method, shrink, true));
     let rgb = |i: usize| -> [f32; 3] {
         let p = &src[i * ch..];
         if ch >= 3 { [conv(p[0]), conv(p[1]), conv(p[2])] } else { [conv(p[0]); 3] }
@@ -90,14 +233,31 @@ fn resample<T: Copy>(
     out
 }
 
+/// The first three channels of an interleaved 8-bit image (or its one grey channel), resized
+/// with [`resize_u8`], as RGB f32.
+fn resize_u8_rgb(src: &[u8], [w, h, ch]: [usize; 3], [dw, dh]: [usize; 2], method: Resize) -> Vec<f32> {
+    let keep = if ch >= 3 { 3 } else { 1 };
+    let packed: Vec<u8> =
+        if ch == keep { src.to_vec() } else { src.chunks_exact(ch).flat_map(|p| p[..keep].to_vec()).collect() };
+    let out = resize_u8(&packed, [w, h, keep], [dw, dh], method);
+    if keep == 3 {
+        out.into_iter().map(f32::from).collect()
+    } else {
+        out.into_iter().flat_map(|v| [f32::from(v); 3]).collect()
+    }
+}
+
 /// The image resized to `dw x dh`, RGB, HWC, f32 in 0..255. Any bit depth and channel count.
+/// 8-bit images are resized exactly as `cv2.resize` does ([`resize_u8`]); 16-bit and float images
+/// with the same sampling positions and weights in f32, without OpenCV's rounding (16-bit values
+/// divided by 257, floats times 255).
 pub fn resize_rgb(img: &DynamicImage, dw: usize, dh: usize, method: Resize) -> Vec<f32> {
     let (w, h) = (img.width() as usize, img.height() as usize);
     match img {
-        DynamicImage::ImageRgb8(b) => resample(b.as_raw(), [w, h, 3], [dw, dh], method, |v| v as f32),
-        DynamicImage::ImageRgba8(b) => resample(b.as_raw(), [w, h, 4], [dw, dh], method, |v| v as f32),
-        DynamicImage::ImageLuma8(b) => resample(b.as_raw(), [w, h, 1], [dw, dh], method, |v| v as f32),
-        DynamicImage::ImageLumaA8(b) => resample(b.as_raw(), [w, h, 2], [dw, dh], method, |v| v as f32),
+        DynamicImage::ImageRgb8(b) => resize_u8_rgb(b.as_raw(), [w, h, 3], [dw, dh], method),
+        DynamicImage::ImageRgba8(b) => resize_u8_rgb(b.as_raw(), [w, h, 4], [dw, dh], method),
+        DynamicImage::ImageLuma8(b) => resize_u8_rgb(b.as_raw(), [w, h, 1], [dw, dh], method),
+        DynamicImage::ImageLumaA8(b) => resize_u8_rgb(b.as_raw(), [w, h, 2], [dw, dh], method),
         DynamicImage::ImageRgb16(b) => resample(b.as_raw(), [w, h, 3], [dw, dh], method, |v| v as f32 / 257.0),
         DynamicImage::ImageRgba16(b) => resample(b.as_raw(), [w, h, 4], [dw, dh], method, |v| v as f32 / 257.0),
         DynamicImage::ImageLuma16(b) => resample(b.as_raw(), [w, h, 1], [dw, dh], method, |v| v as f32 / 257.0),

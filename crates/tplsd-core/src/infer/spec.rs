@@ -57,9 +57,10 @@ pub enum Normalize {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Resize {
-    /// Bilinear with pixel-centre alignment (OpenCV's `INTER_LINEAR`).
+    /// Bilinear with pixel-centre alignment (OpenCV's `INTER_LINEAR`; bit-exact for 8-bit images).
     Bilinear,
-    /// Pixel-area averaging when shrinking, bilinear when enlarging (OpenCV's `INTER_AREA`).
+    /// OpenCV's `INTER_AREA`: pixel-area averaging when both axes shrink, else its linear path
+    /// (bit-exact for 8-bit images).
     Area,
 }
 
