@@ -287,3 +287,61 @@ def lcnn_sap(preds, gts, thresholds=(5, 10, 15)):
         i = np.where(recall[1:] != recall[:-1])[0]
         out[t] = 100 * float(np.sum((recall[i + 1] - recall[i]) * precision[i + 1]))
     return out
+
+
+def tplsd_lap(preds, gts, f=24.0, eta_theta=10.0, eta_l=0.5):
+    """TP-LSD's LAP (Metrics/LAP), written out plainly in the 128 frame: each detection, in pooled
+    descending confidence, takes its best-LMS ground truth of its image; a TP iff LMS >= 0.5 and
+    that ground truth is unused. Every ground truth counts as a positive, a zero-length one too
+    (its plane normal is NaN, so nothing ever matches it). Returns the reference's AP in percent
+    (recall and precision sorted independently)."""
+    def normal(l, c):
+        a = np.array([(l[0] - c[0]) / f, (l[1] - c[1]) / f, 1.0])
+        b = np.array([(l[2] - c[0]) / f, (l[3] - c[1]) / f, 1.0])
+        n = np.cross(a, b)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return n / np.linalg.norm(n)
+
+    def lms(p, g):
+        c = ((g[0] + g[2]) / 2, (g[1] + g[3]) / 2)
+        with np.errstate(invalid="ignore"):
+            theta = np.degrees(np.arccos(np.clip(normal(g, c) @ normal(p, c), -1, 1)))
+        theta = 180 - theta if theta > 90 else theta
+        if not theta < eta_theta:  # NaN for a zero-length segment
+            return 0.0
+        d = np.array([g[2] - g[0], g[3] - g[1]])
+        lg = np.hypot(*d)
+        u = d / lg
+        t = sorted([(p[0] - g[0]) * u[0] + (p[1] - g[1]) * u[1], (p[2] - g[0]) * u[0] + (p[3] - g[1]) * u[1]])
+        lo, hi = np.clip(t, 0, lg)
+        cov = hi - lo
+        if cov <= 0 or cov / lg < eta_l:
+            return 0.0
+        s = np.array([p[2] - p[0], p[3] - p[1]])
+        lp = np.hypot(*s)
+        phi = np.arccos(np.clip(s @ d / lp / lg, -1, 1))
+        r_pred = abs(cov / np.cos(phi)) / lp
+        if not r_pred >= eta_l:
+            return 0.0
+        return (1 - theta / eta_theta) * float(np.clip((cov / lg + r_pred) / 2, 0, 1))
+
+    dets = sorted(((s, i, np.asarray(l, float)) for i, (ls, ss) in enumerate(preds) for l, s in zip(ls, ss)),
+                  key=lambda d: -d[0])
+    used = [np.zeros(len(g), bool) for g in gts]
+    npos = sum(len(g) for g in gts)
+    tp = []
+    for _, i, p in dets:
+        scores = [lms(p, np.asarray(g, float)) for g in gts[i]]
+        j = int(np.argmax(scores)) if scores else -1
+        ok = j >= 0 and scores[j] >= 0.5 and not used[i][j]
+        if ok:
+            used[i][j] = True
+        tp.append(ok)
+    tp = np.array(tp, float)
+    atp, afp = np.cumsum(tp), np.cumsum(1 - tp)
+    rec = sorted(atp / npos)
+    prec = sorted(atp / np.maximum(atp + afp, 1e-12))[::-1]
+    mrec, mpre = [0.0] + list(rec) + [1.0], [0.0] + list(prec) + [0.0]
+    for k in range(len(mpre) - 1, 0, -1):
+        mpre[k - 1] = max(mpre[k - 1], mpre[k])
+    return 100 * sum((mrec[k] - mrec[k - 1]) * mpre[k] for k in range(1, len(mrec)) if mrec[k] != mrec[k - 1])

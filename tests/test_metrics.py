@@ -212,7 +212,7 @@ def test_questionable_input_is_counted_not_dropped_silently():
     w = r["warnings"]
     assert (w["zero_length_gt"], w["zero_length_pred"], w["outside_image"], w["score_out_of_range"], w["images_without_gt"]) == (1, 1, 1, 1, 1)
     assert r["unmatched"] == {"pred_without_gt": ["zzz.png"], "gt_without_pred": ["c.png"]}
-    assert r["counts"]["gt"] == 2  # the zero-length GT is excluded, c.png's counts as missed
+    assert r["counts"]["gt"] == 3  # the zero-length GT is kept (as the references do), c.png's counts as missed
     assert r["counts"]["pred"] == 4
 
 
@@ -280,3 +280,44 @@ def test_cli_eval_on_real_model_output(wireframe, mlsd_dir, tmp_path, capsys):
     assert 53 < r["sAP10"] < 57 and 58 < r["LAP"] < 62 and 0.77 < r["FH"] < 0.81, r
     assert plot.stat().st_size > 10_000
     assert cli(["eval", "--gt", str(wireframe / "test49.json"), "--pred", str(pred), "--metrics", "sap,iou"]) == 2
+
+
+ZERO = {  # 128 x 128 images: an 80-pixel line and a zero-length one at (60, 90)
+    "gt only": ([[10, 20, 90, 20], [60, 90, 60, 90]], [[[10, 20, 90, 20]], [0.9]]),
+    "pred only": ([[10, 20, 90, 20]], [[[10, 20, 90, 20], [60, 90, 60, 90]], [0.9, 0.8]]),
+    "both": ([[10, 20, 90, 20], [60, 90, 60, 90]], [[[10, 20, 90, 20], [60, 90, 60, 90]], [0.9, 0.8]]),
+    "both, point ranked first": ([[10, 20, 90, 20], [60, 90, 60, 90]], [[[10, 20, 90, 20], [60, 90, 60, 90]], [0.7, 0.8]]),
+}
+
+
+@pytest.mark.parametrize("case", list(ZERO))
+def test_zero_length_segments_score_as_the_references_do(case):
+    """sAP as L-CNN (a zero-length GT can be matched, a zero-length prediction is a TP or FP like
+    any other), LAP as TP-LSD's Metrics/LAP (every GT is a positive; a zero-length one or a
+    zero-length prediction never matches), FH rasterising a zero-length segment as its point.
+    Expected values from the plain references in tests/reference.py."""
+    from reference import lcnn_sap, tplsd_lap
+
+    gt, (lines, scores) = ZERO[case]
+    g = [{"filename": "a.png", "width": 128, "height": 128, "lines": gt}]
+    p = [{"filename": "a.png", "lines": lines, "scores": scores}]
+    r = M.evaluate(p, g, fh_thresholds=[0.5])
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    want = lcnn_sap([(np.asarray(lines)[order], np.asarray(scores)[order])], [gt])
+    for t in (5, 10, 15):
+        assert r[f"sAP{t}"] == pytest.approx(want[t], abs=1e-9), (case, t)
+    assert r["LAP"] == pytest.approx(tplsd_lap([(lines, scores)], [gt]), abs=1e-9)
+    assert r["counts"]["gt"] == len(gt)
+    n_pred_px = 80 + (len(lines) > 1)  # ceil(80) points, plus the point
+    n_gt_px = 80 + (len(gt) > 1)
+    matched = 80 + (len(gt) > 1 and len(lines) > 1)
+    assert r["FH"] == pytest.approx(2 * matched / (n_pred_px + n_gt_px), abs=1e-9)
+
+
+def test_zero_length_issue_example():
+    """One 80-pixel line and one zero-length line as ground truth, the 80-pixel line predicted:
+    sAP10 is 50 as in L-CNN (it was 100 while zero-length ground truth was dropped)."""
+    gt, (lines, scores) = ZERO["gt only"]
+    r = M.evaluate([{"filename": "a.png", "lines": lines, "scores": scores}],
+                   [{"filename": "a.png", "width": 128, "height": 128, "lines": gt}])
+    assert r["sAP10"] == pytest.approx(50.0) and r["LAP"] == pytest.approx(50.0)

@@ -96,7 +96,8 @@ const NONE: u32 = u32::MAX;
 /// Calls `mark(pixel_index, segment_index)`.
 pub fn rasterize(lines: &[[f64; 4]], w: usize, h: usize, mut mark: impl FnMut(usize, usize)) {
     for (k, l) in lines.iter().enumerate() {
-        let n = ((l[2] - l[0]).powi(2) + (l[3] - l[1]).powi(2)).sqrt().ceil() as usize;
+        // ceil(length) points, as MATLAB's linspace; a zero-length segment is its one point.
+        let n = (((l[2] - l[0]).powi(2) + (l[3] - l[1]).powi(2)).sqrt().ceil() as usize).max(1);
         for j in 0..n {
             let t = if n == 1 { 1.0 } else { j as f64 / (n - 1) as f64 };
             let (x, y) = (l[0] + (l[2] - l[0]) * t, l[1] + (l[3] - l[1]) * t);

@@ -89,9 +89,10 @@ impl Default for EvalConfig {
 /// Counts of questionable input, reported rather than silently absorbed.
 #[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Warnings {
-    /// Ground-truth segments of zero length (dropped: no metric can match them).
+    /// Ground-truth segments of zero length (kept and scored as the references do: sAP can match
+    /// them, LAP counts them as missed, FH rasterises each as one point).
     pub zero_length_gt: usize,
-    /// Predicted segments of zero length (kept; they match nothing in LAP).
+    /// Predicted segments of zero length (kept; they match nothing in LAP, a point in FH).
     pub zero_length_pred: usize,
     /// Segments with an endpoint more than a pixel outside the image (kept; FH clamps them).
     pub outside_image: usize,
@@ -287,7 +288,7 @@ fn rank_order(scores: &[f64]) -> Vec<usize> {
     idx
 }
 
-/// A checked copy of one image's input, in rank order, with zero-length GT dropped.
+/// A checked copy of one image's input, predictions in rank order.
 #[derive(Clone, Debug)]
 pub(crate) struct Checked {
     pub filename: String,
@@ -325,11 +326,10 @@ fn check(s: &Sample) -> Result<Checked> {
             return Err(Error::NonFinite(format!("{name}: ground-truth line {i} is {l:?}")));
         }
         w.outside_image += outside(l) as usize;
-        if l[0] == l[2] && l[1] == l[3] {
-            w.zero_length_gt += 1;
-        } else {
-            gt.push(*l);
-        }
+        // Kept, as the references keep them: sAP can match one (L-CNN), LAP counts it as a
+        // positive no prediction can score on (TP-LSD), FH rasterises it as one point.
+        w.zero_length_gt += (l[0] == l[2] && l[1] == l[3]) as usize;
+        gt.push(*l);
     }
     for (i, (l, sc)) in s.pred.iter().zip(s.scores).enumerate() {
         if !l.iter().all(|v| v.is_finite()) {
@@ -608,7 +608,7 @@ impl EvalConfig {
 pub struct Report {
     /// Images evaluated.
     pub n_images: usize,
-    /// Ground-truth segments (zero-length ones excluded).
+    /// Ground-truth segments (zero-length ones included).
     pub n_gt: usize,
     /// Predicted segments.
     pub n_pred: usize,
@@ -663,7 +663,7 @@ mod tests {
         let pred = [[2.0, 2.0, 2.0, 2.0], [0.0, 0.0, 50.0, 5.0]];
         let s = Sample { filename: "a", width: 10.0, height: 10.0, gt: &gt, pred: &pred, scores: &[1.5, 0.5] };
         let c = check(&s).unwrap();
-        assert_eq!(c.gt.len(), 1);
+        assert_eq!(c.gt.len(), 2);
         let w = c.warnings;
         assert_eq!((w.zero_length_gt, w.zero_length_pred, w.outside_image, w.score_out_of_range), (1, 1, 1, 1));
     }
