@@ -19,6 +19,8 @@ from ._core import (
     TplsdError,
     TplsdIOError,
     __version__,
+    max_image_pixels,
+    set_max_image_pixels,
 )
 from .decoding import decode, decode_batch, encode, peaks
 from .detector import Detection, Detector, default_model_path, detect
@@ -41,5 +43,7 @@ __all__ = [
     "default_model_path",
     "detect",
     "encode",
+    "max_image_pixels",
     "peaks",
+    "set_max_image_pixels",
 ]

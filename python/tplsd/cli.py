@@ -25,6 +25,73 @@ def _expand(inputs: Sequence[str], recursive: bool = False) -> List[Path]:
     return out
 
 
+def _output_file_error(path: Optional[str], flag: str) -> Optional[str]:
+    """Why ``path`` cannot be written as a file, checked before any work; None when it can."""
+    if not path:
+        return None
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    if p.is_dir():
+        return f"{flag} {path} is a folder; give a file name"
+    if not parent.is_dir():
+        return f"{flag} {path}: the folder {parent} does not exist"
+    if not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        return f"{flag} {path}: not writable"
+    return None
+
+
+def _output_dir_error(path: Optional[str], flag: str) -> Optional[str]:
+    """Why ``path`` cannot be used (or made) as an output folder; None when it can."""
+    if not path:
+        return None
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        return f"{flag} {path} is a file; give a folder"
+    if p.is_dir():
+        return None if os.access(p, os.W_OK) else f"{flag} {path}: not writable"
+    parent = next((q for q in p.parents if q.exists()), Path("."))
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        return f"{flag} {path}: cannot create it under {parent}"
+    return None
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{v} is negative")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    v = _non_negative_int(text)
+    if v == 0:
+        raise argparse.ArgumentTypeError("must be at least 1")
+    return v
+
+
+def _number(text: str) -> float:
+    """A finite float (argparse's float also takes nan and inf)."""
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text} is not a finite number")
+    return v
+
+
+def _number_list(text: str) -> List[float]:
+    vals = [_number(v) for v in text.split(",") if v.strip()]
+    if not vals or any(v <= 0 for v in vals):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected positive numbers separated by commas")
+    return vals
+
+
 def _name_clash(images: Sequence[Path], args: argparse.Namespace) -> Optional[str]:
     """Why two inputs would overwrite each other's overlay (``<stem>.png``) or share a JSON
     ``filename`` (the file name, which ``tplsd eval`` matches on); None when they would not."""
@@ -56,10 +123,19 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         print("error: this build of tplsd has no default model (tplsd/models/default.onnx); pass --model PATH.onnx "
               "(and --spec mlsd|tplsd|SPEC.json if the model has no tplsd_spec metadata)", file=sys.stderr)
         return 2
-    images = _expand(args.images)
+    for problem in (_output_file_error(args.json, "--json"), _output_dir_error(args.draw, "--draw")):
+        if problem:
+            print(f"error: {problem}", file=sys.stderr)
+            return 2
+    images = _expand(args.images, recursive=args.recursive)
     if not images:
         print("error: no images found in " + " ".join(args.images), file=sys.stderr)
         return 2
+    if not args.recursive:
+        subfolders = [d for s in args.images if Path(s).is_dir() for d in Path(s).iterdir() if d.is_dir()]
+        if subfolders:
+            print(f"note: {len(subfolders)} subfolder(s) not searched (e.g. {subfolders[0]}); pass --recursive to "
+                  "include them", file=sys.stderr)
     clash = _name_clash(images, args)
     if clash:
         print(f"error: {clash}", file=sys.stderr)
@@ -171,6 +247,17 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from .io import load_ground_truth, load_predictions
     from .metrics import METRICS, evaluate
 
+    for problem in (_output_file_error(args.json, "--json"), _output_file_error(args.plot, "--plot")):
+        if problem:
+            print(f"error: {problem}", file=sys.stderr)
+            return 2
+    if args.plot:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            print("error: --plot needs matplotlib: pip install 'tplsd[eval]'", file=sys.stderr)
+            return 2
+
     metrics = tuple(m.strip().lower() for m in args.metrics.split(",") if m.strip())
     bad = [m for m in metrics if m not in METRICS]
     if bad:
@@ -179,9 +266,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     try:
         gt = load_ground_truth(args.gt)
         pred = load_predictions(args.pred, gt)
-        sap_t = [float(v) for v in args.sap_thresholds.split(",")]
-        report = evaluate(pred, gt, metrics, sap_thresholds=sap_t, fh_thresholds=args.fh_thresholds,
-                          fh_per_image=args.fh_per_image, progress=True)
+        sap_t = args.sap_thresholds
+        import warnings
+
+        with warnings.catch_warnings():  # the report's unmatched records are printed below
+            warnings.simplefilter("ignore", UserWarning)
+            report = evaluate(pred, gt, metrics, sap_thresholds=sap_t, fh_thresholds=args.fh_thresholds,
+                              fh_per_image=args.fh_per_image, progress=True)
     except (TplsdError, OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -205,13 +296,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             json.dump(report, f, indent=1)
         print(f"wrote {args.json}", file=sys.stderr)
     if args.plot:
-        try:
-            from .plot import plot_reports
+        from .plot import plot_reports
 
-            plot_reports(report, args.plot)
-        except ImportError:
-            print("error: --plot needs matplotlib: pip install 'tplsd[eval]'", file=sys.stderr)
-            return 2
+        plot_reports(report, args.plot)
         print(f"wrote {args.plot}", file=sys.stderr)
     return 0
 
@@ -228,6 +315,8 @@ def _need_torch(command: str) -> bool:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from . import TplsdError
+
     if not _need_torch("train"):
         return 2
     from .train.trainer import load_config, train
@@ -242,7 +331,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         try:
             recipe.run(args.recipe, args.shared, None if args.out == "runs/train" else args.out, args.export,
                        list(args.set or []))
-        except (ValueError, FileNotFoundError) as e:
+        except (ValueError, FileNotFoundError, TplsdError) as e:
             print(f"tplsd train: {e}", file=sys.stderr)
             return 2
         return 0
@@ -266,7 +355,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if resume is not None and not Path(resume).exists():
         print(f"tplsd train: --resume {resume}: no such checkpoint", file=sys.stderr)
         return 2
-    metrics = train(cfg, args.out, resume)
+    try:
+        metrics = train(cfg, args.out, resume)
+    except (ValueError, FileNotFoundError, TplsdError) as e:  # bad data or settings, found at the start
+        print(f"tplsd train: {e}", file=sys.stderr)
+        return 2
     if metrics:
         print(json.dumps(metrics))
     return 0
@@ -338,28 +431,30 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--model", help="ONNX model (default: the packaged model, if this build has one)")
     d.add_argument("--spec", help="model spec: preset 'tplsd' or 'mlsd', or a JSON file "
                                   "(default: the spec stored in the model)")
-    d.add_argument("--threshold", type=float, help="keep segments with score > T (default: the spec's)")
-    d.add_argument("--top-k", type=int, help="keep at most K segments per image (default: the spec's)")
-    d.add_argument("--min-length", type=float, help="drop segments not longer than this, in map pixels "
+    d.add_argument("--threshold", type=_number, help="keep segments with score > T (default: the spec's; "
+                                                     "0.01 to evaluate, as MODEL_CARD.md does)")
+    d.add_argument("--top-k", type=_positive_int, help="keep at most K segments per image (default: the spec's)")
+    d.add_argument("--min-length", type=_number, help="drop segments not longer than this, in map pixels "
                                                     "(default: the spec's)")
-    d.add_argument("--dedupe", type=float, metavar="D", help="drop segments whose endpoints both lie within D map "
+    d.add_argument("--dedupe", type=_number, metavar="D", help="drop segments whose endpoints both lie within D map "
                                                              "pixels of a better one, 0 = off (default: the spec's)")
-    d.add_argument("--snap", type=float, metavar="S", help="move segments sideways onto the line map's ridge, at "
+    d.add_argument("--snap", type=_number, metavar="S", help="move segments sideways onto the line map's ridge, at "
                                                            "most S map pixels, 0 = off (default: the spec's)")
-    d.add_argument("--extend", type=float, metavar="T", help="grow segment ends along the line map's ridge while it "
+    d.add_argument("--extend", type=_number, metavar="T", help="grow segment ends along the line map's ridge while it "
                                                              "stays above T, 0 = off (default: the spec's)")
-    d.add_argument("--trim", type=float, metavar="T", help="pull back segment ends that run past the line map's "
+    d.add_argument("--trim", type=_number, metavar="T", help="pull back segment ends that run past the line map's "
                                                            "ridge (above T), 0 = off (default: the spec's)")
-    d.add_argument("--merge", type=float, metavar="D", help="merge segments lying along a better one (ends within D "
+    d.add_argument("--merge", type=_number, metavar="D", help="merge segments lying along a better one (ends within D "
                                                             "map pixels of it or of its line), which grows to cover "
                                                             "both and ranks higher, 0 = off (default: the spec's)")
-    d.add_argument("--merge-weight", type=float, metavar="W", help="how much each merged segment raises the score, "
+    d.add_argument("--merge-weight", type=_number, metavar="W", help="how much each merged segment raises the score, "
                                                                    "in [0, 1] (default: the spec's)")
     d.add_argument("--json", metavar="OUT.json", help="write [{filename, width, height, lines, scores}] "
                                                        "(the format tplsd eval reads; filename: the file's name)")
     d.add_argument("--draw", metavar="OUT_DIR", help="write an overlay OUT_DIR/<stem>.png per image")
     d.add_argument("--provider", default="cpu", help="cpu (default) or cuda[:N]")
-    d.add_argument("--threads", type=int, default=0, help="ONNX Runtime threads (default 0: its choice)")
+    d.add_argument("--threads", type=_non_negative_int, default=0, help="ONNX Runtime threads (default 0: its choice)")
+    d.add_argument("--recursive", action="store_true", help="also search the subfolders of directories given")
     d.set_defaults(func=_cmd_detect)
 
     e = sub.add_parser("eval", help="evaluate predictions: sAP, LAP, FH/APH",
@@ -370,7 +465,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--pred", required=True, help="predictions: tplsd detect --json output, HAWP JSON, or a "
                                                  "directory of L-CNN npz files")
     e.add_argument("--metrics", default="sap,lap,fh", help="comma-separated subset of sap,lap,fh (default all)")
-    e.add_argument("--sap-thresholds", default="5,10,15", help="sAP distance thresholds (default 5,10,15)")
+    e.add_argument("--sap-thresholds", default=[5.0, 10.0, 15.0], type=_number_list,
+                   help="sAP distance thresholds, comma-separated (default 5,10,15)")
     e.add_argument("--fh-thresholds", type=_fh_thresholds, default=None,
                    help="FH score thresholds: comma list, 'lcnn' (L-CNN's 12), or log:LO:HI:N "
                         "(default 0.05,0.10,...,0.95)")
@@ -389,13 +485,13 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--model", required=True, help="teacher ONNX model, e.g. mlsd_large_512_maps.onnx")
     lb.add_argument("--spec", help="model spec: preset 'tplsd', 'mlsd' or 'mobile', or a JSON file "
                                    "(default: the spec stored in the model)")
-    lb.add_argument("--threshold", type=float, default=0.25, help="keep segments with score > T (default 0.25)")
-    lb.add_argument("--min-length", type=float, default=10.0,
+    lb.add_argument("--threshold", type=_number, default=0.25, help="keep segments with score > T (default 0.25)")
+    lb.add_argument("--min-length", type=_number, default=10.0,
                     help="drop segments not longer than this, in the model's map pixels (default 10)")
     lb.add_argument("--out", required=True, metavar="LABELS.json", help="ground truth file to write")
     lb.add_argument("--root", help="file names are written relative to this folder (default: the inputs' "
                                    "common folder); pass it to tplsd train as --images")
-    lb.add_argument("--threads", type=int, default=0, help="ONNX Runtime threads (default 0: its choice)")
+    lb.add_argument("--threads", type=_non_negative_int, default=0, help="ONNX Runtime threads (default 0: its choice)")
     lb.set_defaults(func=_cmd_label)
 
     t = sub.add_parser("train", help="train a TP-LSD model (needs tplsd[train])",
@@ -428,22 +524,22 @@ def build_parser() -> argparse.ArgumentParser:
                                    "spec in the metadata, so tplsd detect --model OUT.onnx needs no other flag.")
     x.add_argument("checkpoint", help="checkpoint written by tplsd train (last.pt or best.pt)")
     x.add_argument("output", help="ONNX file to write")
-    x.add_argument("--input-size", type=int, help="input size (default: the training size)")
-    x.add_argument("--threshold", type=float, help="default score threshold stored in the spec (default 0.25)")
+    x.add_argument("--input-size", type=_positive_int, help="input size (default: the training size)")
+    x.add_argument("--threshold", type=_number, help="default score threshold stored in the spec (default 0.25)")
     x.add_argument("--calibrate", action="store_true",
                    help="store instead the threshold at the best sF10 on the checkpoint's validation set")
-    x.add_argument("--min-length", type=float, help="default minimum length (map pixels) stored in the spec")
-    x.add_argument("--dedupe", type=float, help="default dedupe distance (map pixels) stored in the spec, also used by "
+    x.add_argument("--min-length", type=_number, help="default minimum length (map pixels) stored in the spec")
+    x.add_argument("--dedupe", type=_number, help="default dedupe distance (map pixels) stored in the spec, also used by "
                                                 "--calibrate: drop segments lying on a better one (default 0 = off)")
-    x.add_argument("--snap", type=float, help="default snap reach (map pixels) stored in the spec, also used by "
+    x.add_argument("--snap", type=_number, help="default snap reach (map pixels) stored in the spec, also used by "
                                               "--calibrate: move segments onto the line map's ridge (default 0 = off)")
-    x.add_argument("--extend", type=float, help="default extend threshold stored in the spec, also used by --calibrate: "
+    x.add_argument("--extend", type=_number, help="default extend threshold stored in the spec, also used by --calibrate: "
                                                 "grow segment ends along the line map's ridge (default 0 = off)")
-    x.add_argument("--trim", type=float, help="default trim threshold stored in the spec, also used by --calibrate: "
+    x.add_argument("--trim", type=_number, help="default trim threshold stored in the spec, also used by --calibrate: "
                                               "pull back segment ends past the line map's ridge (default 0 = off)")
-    x.add_argument("--merge", type=float, help="default merge distance (map pixels) stored in the spec, also used by "
+    x.add_argument("--merge", type=_number, help="default merge distance (map pixels) stored in the spec, also used by "
                                                "--calibrate: join segments lying along a better one (default 0 = off)")
-    x.add_argument("--merge-weight", type=float, help="default merge weight stored in the spec, also used by "
+    x.add_argument("--merge-weight", type=_number, help="default merge weight stored in the spec, also used by "
                                                       "--calibrate: how much a merged segment raises the score "
                                                       "(default 0.2)")
     x.add_argument("--family", help="model family name stored in the spec (default tplsd-<variant>)")
@@ -456,9 +552,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "OUT/images/*.png and OUT/SPLIT.json in the Wireframe (L-CNN) layout, readable by "
                                    "tplsd train --data and tplsd eval --gt.")
     y.add_argument("--out", required=True, help="output folder")
-    y.add_argument("--count", type=int, required=True, help="number of scenes")
-    y.add_argument("--size", type=int, default=320, help="image width and height (default 320)")
-    y.add_argument("--seed", type=int, default=0, help="first scene number; scene k is always the same (default 0)")
+    y.add_argument("--count", type=_positive_int, required=True, help="number of scenes")
+    y.add_argument("--size", type=_positive_int, default=320, help="image width and height (default 320)")
+    y.add_argument("--seed", type=_non_negative_int, default=0, help="first scene number; scene k is always the same (default 0)")
     y.add_argument("--split", default="train", help="name of the JSON file (default train)")
     y.add_argument("--kind", help="comma list of room, corridor, facade, shapes (default: a mix)")
     y.add_argument("--split-t-junctions", action="store_true",

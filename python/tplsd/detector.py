@@ -50,6 +50,20 @@ class Detection:
     def to_json(self) -> str:
         return json.dumps(self.to_dict())
 
+    def __repr__(self) -> str:
+        best = f", best score {float(self.scores[0]):.3f}" if len(self) else ""
+        name = f"{self.filename!r}, " if self.filename else ""
+        return f"Detection({name}{len(self)} segments, {self.width}x{self.height}{best})"
+
+    def __eq__(self, other) -> bool:
+        """Equal segments, scores, size and file name (the image itself is not compared)."""
+        if not isinstance(other, Detection):
+            return NotImplemented
+        return (self.width, self.height, self.filename) == (other.width, other.height, other.filename) \
+            and np.array_equal(self.lines, other.lines) and np.array_equal(self.scores, other.scores)
+
+    __hash__ = None  # mutable arrays inside
+
     def draw(self, image: ImageLike = None, width: int = 2, color=(255, 64, 0)):
         """An overlay of the segments on ``image`` (default: the detected image) as a PIL image."""
         from PIL import ImageDraw
@@ -77,7 +91,14 @@ def _to_pil(src: ImageLike):
     from PIL import Image
 
     if isinstance(src, (str, os.PathLike)):
-        return Image.open(src)
+        try:
+            im = Image.open(src)
+            im.load()
+        except FileNotFoundError:
+            raise _core.TplsdIOError(f"{os.fspath(src)}: no such file") from None
+        except (OSError, Image.DecompressionBombError) as e:
+            raise _core.ImageError(f"{os.fspath(src)}: cannot read image: {e}") from None
+        return im
     if isinstance(src, np.ndarray):
         a = src
         if a.dtype != np.uint8:
@@ -87,15 +108,35 @@ def _to_pil(src: ImageLike):
 
 
 def _as_array(image: Any) -> np.ndarray:
-    """A numpy image for the Rust core: uint8, uint16 or float32 (0..1), (H, W) or (H, W, C)."""
+    """A numpy image for the Rust core: uint8, uint16 or float32 (0..1), (H, W) or (H, W, C).
+
+    PIL images: ``F`` (32-bit float) holds 0..1 like a float array; ``I`` and ``I;16`` variants
+    (32-bit and 16-bit integers) must hold 0..65535 and are read as 16-bit; other modes are
+    converted to RGB(A). Arrays of another byte order are read in native order."""
     if isinstance(image, np.ndarray):
         a = image
     elif hasattr(image, "mode") and hasattr(image, "size"):  # PIL
-        if image.mode not in ("L", "LA", "RGB", "RGBA", "I;16"):
-            image = image.convert("RGBA" if "A" in image.mode or "transparency" in image.info else "RGB")
-        a = np.asarray(image)
+        try:
+            image.load()  # a lazily opened file fails here, not in numpy
+        except OSError as e:
+            raise _core.ImageError(f"{getattr(image, 'filename', '') or 'PIL image'}: cannot read image: {e}") from None
+        mode = image.mode
+        if mode in ("I", "I;16", "I;16B", "I;16L", "I;16N"):
+            a = np.asarray(image)
+            if a.size and (a.min() < 0 or a.max() > 65535):
+                raise _core.InvalidValueError(f"PIL image of mode {mode!r} holds {a.min()}..{a.max()}; expected 16-bit "
+                                              "values (0..65535)")
+            a = a.astype(np.uint16)
+        elif mode == "F":
+            a = np.asarray(image, np.float32)
+        else:
+            if mode not in ("L", "LA", "RGB", "RGBA"):
+                image = image.convert("RGBA" if "A" in mode or "transparency" in image.info else "RGB")
+            a = np.asarray(image)
     else:
         raise _core.InvalidValueError(f"cannot read an image from {type(image).__name__}; give a path, a numpy array or a PIL image")
+    if a.dtype.byteorder not in ("=", "|") and a.dtype.byteorder != ("<" if np.little_endian else ">"):
+        a = a.astype(a.dtype.newbyteorder("="))
     if a.dtype == np.float64 or a.dtype == np.float16:
         a = a.astype(np.float32)
     if a.dtype not in (np.uint8, np.uint16, np.float32):
@@ -106,7 +147,8 @@ def _as_array(image: Any) -> np.ndarray:
 class Detector:
     """A line segment detector around an ONNX model.
 
-    ``model`` is a path to an ``.onnx`` file (or its bytes). ``spec`` says how to run it: a preset
+    ``model`` is a path to an ``.onnx`` file (or its bytes); ``None``, the packaged default model.
+    ``spec`` says how to run it: a preset
     (``"tplsd"``, ``"mlsd"``) or a JSON file; by default the spec stored in the model's metadata by
     ``tplsd export``. ``provider`` is ``"cpu"`` or ``"cuda[:N]"``; ``threads`` the ONNX Runtime
     intra-op threads (0: its default). Decoder settings given here (``threshold``, ``top_k``,
@@ -118,15 +160,35 @@ class Detector:
     (87, 4)
     """
 
-    def __init__(self, model: Union[str, os.PathLike, bytes], spec: Optional[str] = None, *,
+    def __init__(self, model: Union[str, os.PathLike, bytes, None] = None, spec: Optional[str] = None, *,
                  provider: str = "cpu", threads: int = 0, **options):
         _runtime.ensure()
+        if model is None:
+            model = _default_or_raise()
+        if not isinstance(threads, int) or isinstance(threads, bool):
+            raise _core.InvalidValueError(f"threads = {threads!r}: expected a whole number (0: ONNX Runtime's choice)")
         if isinstance(model, (bytes, bytearray)):
             self._det = _core.Detector(model_bytes=bytes(model), spec=spec, provider=provider, threads=threads)
-        else:
+        elif isinstance(model, (str, os.PathLike)):
             self._det = _core.Detector(model_path=os.fspath(model), spec=spec, provider=provider, threads=threads)
+        else:
+            raise _core.InvalidValueError(f"model = {type(model).__name__}: expected a path to an .onnx file or its bytes")
         self.options = {k: v for k, v in options.items() if v is not None}
         self._det.check_options(self.options)
+        # What pickling needs to build the same detector again (in another process, say).
+        self._args = (bytes(model) if isinstance(model, (bytes, bytearray)) else os.fspath(model), spec, provider, threads)
+
+    def __reduce__(self):
+        """Pickles as the model (its path, or its bytes), the spec, the provider, the threads and
+        the options: the copy is built anew and gives identical results (multiprocessing, Dask,
+        Ray, Spark)."""
+        model, spec, provider, threads = self._args
+        return (_rebuild, (model, spec, provider, threads, dict(self.options)))
+
+    def __repr__(self) -> str:
+        model = self._args[0]
+        where = f"{len(model)} bytes" if isinstance(model, bytes) else repr(model)
+        return f"Detector({where}, family={self.spec['family']!r}, input={self.input_size})"
 
     @property
     def spec(self) -> Dict[str, Any]:
@@ -143,7 +205,8 @@ class Detector:
 
     def detect(self, image: ImageLike, **options) -> Detection:
         """Detect the segments of one image: a path, a numpy array ``(H, W)`` / ``(H, W, 3|4)``
-        (uint8, uint16 or float in 0..1) or a PIL image. ``options`` override decoder settings."""
+        (uint8, uint16 or float in 0..1; float values outside 0..1, NaN or infinity are refused)
+        or a PIL image. ``options`` override decoder settings (``scale`` is the detector's own)."""
         opts = {**self.options, **{k: v for k, v in options.items() if v is not None}}
         if isinstance(image, (str, os.PathLike)):
             lines, scores, (w, h) = self._det.detect_path(os.fspath(image), opts)
@@ -154,11 +217,29 @@ class Detector:
 
     def preprocess(self, image: ImageLike) -> np.ndarray:
         """The input tensor the model gets for ``image`` (Rust preprocessing per the spec)."""
-        return self._det.preprocess_array(_as_array(_to_pil(image) if _is_path(image) else image))
+        if _is_path(image):  # the same decoder as detect()
+            return self._det.preprocess_path(os.fspath(image))
+        return self._det.preprocess_array(_as_array(image))
 
     def run(self, image: ImageLike) -> Dict[str, np.ndarray]:
         """The model's raw outputs for one image, by output name (after Rust preprocessing)."""
-        return self._det.run_array(_as_array(_to_pil(image) if _is_path(image) else image))
+        if _is_path(image):
+            return self._det.run_path(os.fspath(image))
+        return self._det.run_array(_as_array(image))
+
+
+def _rebuild(model, spec, provider, threads, options) -> "Detector":
+    return Detector(model, spec, provider=provider, threads=threads, **options)
+
+
+def _default_or_raise() -> Path:
+    model = default_model_path()
+    if model is None:
+        raise _core.ModelError(
+            "this build of tplsd has no default model (tplsd/models/default.onnx); pass model=PATH.onnx "
+            "(and spec='mlsd' or 'tplsd' if the model has no tplsd_spec metadata)"
+        )
+    return model
 
 
 def default_model_path() -> Optional[Path]:
@@ -178,12 +259,7 @@ def detect(image: ImageLike, model: Union[str, os.PathLike, None] = None, *, spe
     ``threshold``. See :class:`Detector` for the arguments.
     """
     if model is None:
-        model = default_model_path()
-        if model is None:
-            raise _core.ModelError(
-                "this build of tplsd has no default model (tplsd/models/default.onnx); pass model=PATH.onnx "
-                "(and spec='mlsd' or 'tplsd' if the model has no tplsd_spec metadata)"
-            )
+        model = _default_or_raise()
     key = (os.fspath(model), spec)
     if key not in _cache:
         _cache[key] = Detector(model, spec)

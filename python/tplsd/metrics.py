@@ -81,6 +81,7 @@ def _pairs(predictions: Iterable[Mapping], ground_truth: Iterable[Mapping]):
             raise _core.FormatError(f"{where}: {len(lines)} lines but {len(scores)} scores")
         size = (float(p["width"]), float(p["height"])) if "width" in p and "height" in p else None
         preds[name] = (lines, scores, size)
+    preds = _match_names(preds, gts)
     records = []
     for name, (w, h, gl) in gts.items():
         pl, ps, size = preds.get(name, (np.zeros((0, 4)), np.zeros(0), None))
@@ -92,6 +93,36 @@ def _pairs(predictions: Iterable[Mapping], ground_truth: Iterable[Mapping]):
         "gt_without_pred": sorted(set(gts) - set(preds)),
     }
     return records, unmatched
+
+
+def _base(name: str) -> str:
+    return name.replace("\\", "/").rsplit("/", 1)[-1]
+
+
+def _match_names(preds: Dict[str, Any], gts: Dict[str, Any]) -> Dict[str, Any]:
+    """Prediction records keyed by their ground-truth filename. A record whose filename is not a
+    ground-truth filename matches by its base name (``Detection.to_dict()`` keeps the path as
+    given; ``tplsd detect --json`` writes the file name), when that base name is unique. Raises
+    ``FormatError`` when records exist and none matches; warns when some do not."""
+    by_base: Dict[str, Optional[str]] = {}
+    for g in gts:
+        by_base[_base(g)] = None if _base(g) in by_base else g  # None: ambiguous
+    out: Dict[str, Any] = {}
+    for name, rec in preds.items():
+        key = name if name in gts else (_base(name) if _base(name) in gts else by_base.get(_base(name)) or name)
+        if key in out:
+            raise _core.FormatError(f"prediction records {name!r} and another both match the ground truth {key!r}")
+        out[key] = rec
+    unmatched = [n for n in out if n not in gts]
+    if preds and len(unmatched) == len(out):
+        raise _core.FormatError(f"none of the {len(preds)} prediction records matches a ground-truth filename "
+                                f"(e.g. prediction {next(iter(preds))!r}, ground truth {next(iter(gts), None)!r})")
+    if unmatched:
+        import warnings
+
+        warnings.warn(f"{len(unmatched)} of {len(preds)} prediction records match no ground-truth filename and are "
+                      f"not scored: {', '.join(unmatched[:5])}" + (" ..." if len(unmatched) > 5 else ""), stacklevel=4)
+    return out
 
 
 def _config(metrics, sap_thresholds, fh_thresholds, fh_per_image, fh_max_dist, frame, lap_options, curve_points) -> dict:

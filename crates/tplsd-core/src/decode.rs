@@ -310,11 +310,13 @@ fn score_row(maps: &Maps, cfg: &DecodeConfig, y: usize, out: &mut [f32]) -> Resu
             None => out.iter_mut().zip(line.iter()).for_each(|(s, &l)| *s *= gate(l)),
         }
     }
-    // NaN in either map shows up in the product. A branch-free count first (it vectorises).
-    if out.iter().map(|v| v.is_nan() as u32).sum::<u32>() > 0 {
-        let x = out.iter().position(|v| v.is_nan()).expect("a NaN was counted");
-        let which = if maps.root[[y, x]].is_nan() { "root" } else { "line" };
-        return Err(Error::NonFinite(format!("{which} map is NaN at row {y}, column {x}")));
+    // NaN or infinity in either map shows up in the product (a score of inf would rank above
+    // every real one). A branch-free count first (it vectorises).
+    if out.iter().map(|v| !v.is_finite() as u32).sum::<u32>() > 0 {
+        let x = out.iter().position(|v| !v.is_finite()).expect("a non-finite score was counted");
+        let r = maps.root[[y, x]];
+        let (which, v) = if !f(r).is_finite() { ("root", r) } else { ("line", maps.line.as_ref().map_or(r, |l| l[[y, x]])) };
+        return Err(Error::NonFinite(format!("{which} map is {v} at row {y}, column {x}")));
     }
     Ok(())
 }

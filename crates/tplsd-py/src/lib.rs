@@ -243,7 +243,17 @@ fn array_to_image(obj: &Bound<'_, PyAny>) -> PyResult<DynamicImage> {
         let ro = a.readonly();
         let v = ro.as_array();
         let (w, h, c) = dims(v.shape())?;
-        // Float images: image has only RGB(A) float formats, so gray (+alpha) is widened.
+        // Float images hold 0..1; a NaN or a value outside is refused, not read as some other picture.
+        if let Some(((y, x), bad)) = v.indexed_iter().find(|(_, p)| !p.is_finite()).map(|(i, p)| ((i[0], i[1]), *p)) {
+            return Err(NonFiniteError::new_err(format!("image array holds {bad} at row {y}, column {x}")));
+        }
+        let (lo, hi) = v.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &p| (a.min(p), b.max(p)));
+        if lo < 0.0 || hi > 1.0 {
+            return Err(InvalidValueError::new_err(format!(
+                "float image values must lie in 0..1, this one spans {lo}..{hi} (divide a 0..255 image by 255)"
+            )));
+        }
+        // image has only RGB(A) float formats, so gray (+alpha) is widened.
         let flat: Vec<f32> = v.iter().copied().collect();
         let data: Vec<f32> = match c {
             1 => flat.iter().flat_map(|&g| [g, g, g]).collect(),
@@ -268,6 +278,18 @@ struct Detector {
     inner: CoreDetector,
 }
 
+impl Detector {
+    /// The spec's decoder settings with `options` over them; `scale` is the detector's own.
+    fn options(&self, options: Option<&Bound<'_, PyDict>>) -> PyResult<DecodeConfig> {
+        if let Some(v) = options.and_then(|d| d.get_item("scale").ok().flatten()).filter(|v| !v.is_none()) {
+            return Err(InvalidValueError::new_err(format!(
+                "scale = {v}: a detector sets the scale itself, from the image and map sizes; it is not a detection option"
+            )));
+        }
+        decode_config(self.inner.spec().decode.clone(), None, options)
+    }
+}
+
 #[pymethods]
 impl Detector {
     #[new]
@@ -278,8 +300,10 @@ impl Detector {
         model_bytes: Option<Vec<u8>>,
         spec: Option<&str>,
         provider: &str,
-        threads: usize,
+        threads: i64,
     ) -> PyResult<Self> {
+        let threads = usize::try_from(threads)
+            .map_err(|_| InvalidValueError::new_err(format!("threads = {threads}: expected 0 (ONNX Runtime's choice) or more")))?;
         let mut b = match (model_path, model_bytes) {
             (Some(p), None) => CoreDetector::builder(p),
             (None, Some(bytes)) => CoreDetector::builder_from_bytes(bytes),
@@ -310,7 +334,7 @@ impl Detector {
 
     /// check_options(options): raises the error that detecting with these decoder options would.
     fn check_options(&self, options: &Bound<'_, PyDict>) -> PyResult<()> {
-        let cfg = decode_config(self.inner.spec().decode.clone(), None, Some(options))?;
+        let cfg = self.options(Some(options))?;
         self.inner.spec().check_decode(&cfg).map_err(to_py)
     }
 
@@ -322,7 +346,7 @@ impl Detector {
         path: std::path::PathBuf,
         options: Option<&Bound<'py, PyDict>>,
     ) -> PyResult<LinesAndSize<'py>> {
-        let cfg = decode_config(self.inner.spec().decode.clone(), None, options)?;
+        let cfg = self.options(options)?;
         let (segs, size) = py
             .detach(|| {
                 let img = infer::open_image(&path)?;
@@ -342,7 +366,7 @@ impl Detector {
         image: &Bound<'py, PyAny>,
         options: Option<&Bound<'py, PyDict>>,
     ) -> PyResult<Lines<'py>> {
-        let cfg = decode_config(self.inner.spec().decode.clone(), None, options)?;
+        let cfg = self.options(options)?;
         let img = array_to_image(image)?;
         let segs = py.detach(|| self.inner.detect_with(&img, &cfg)).map_err(to_py)?;
         Ok(segments_to_numpy(py, &segs))
@@ -356,6 +380,26 @@ impl Detector {
     ) -> PyResult<Bound<'py, numpy::PyArray4<f32>>> {
         let img = array_to_image(image)?;
         Ok(py.detach(|| self.inner.preprocess(&img)).into_pyarray(py))
+    }
+
+    /// preprocess_path(path) -> the model's input tensor for the image file (decoded as detect_path does).
+    fn preprocess_path<'py>(
+        &self,
+        py: Python<'py>,
+        path: std::path::PathBuf,
+    ) -> PyResult<Bound<'py, numpy::PyArray4<f32>>> {
+        let t = py.detach(|| infer::open_image(&path).map(|img| self.inner.preprocess(&img))).map_err(to_py)?;
+        Ok(t.into_pyarray(py))
+    }
+
+    /// run_path(path) -> dict of the model's raw outputs for the image file.
+    fn run_path<'py>(&self, py: Python<'py>, path: std::path::PathBuf) -> PyResult<Bound<'py, PyDict>> {
+        let outputs = py.detach(|| infer::open_image(&path).and_then(|img| self.inner.run(&img))).map_err(to_py)?;
+        let d = PyDict::new(py);
+        for (k, v) in outputs {
+            d.set_item(k, v.into_pyarray(py))?;
+        }
+        Ok(d)
     }
 
     /// run_array(image) -> dict of the model's raw outputs (numpy arrays).
@@ -522,6 +566,24 @@ fn preprocess<'py>(
     Ok(py.detach(|| infer::preprocess::to_tensor(&img, &spec, [size.0, size.1])).into_pyarray(py))
 }
 
+/// set_max_image_pixels(pixels): the largest image (width x height) read from a file; larger ones
+/// are refused from their header with ImageError (a guard against decompression bombs).
+#[pyfunction]
+fn set_max_image_pixels(pixels: i64) -> PyResult<()> {
+    let p = u64::try_from(pixels)
+        .ok()
+        .filter(|&p| p > 0)
+        .ok_or_else(|| InvalidValueError::new_err(format!("max image pixels = {pixels}: expected a positive number")))?;
+    infer::set_max_image_pixels(p);
+    Ok(())
+}
+
+/// max_image_pixels() -> the current limit of set_max_image_pixels.
+#[pyfunction]
+fn max_image_pixels() -> u64 {
+    infer::max_image_pixels()
+}
+
 /// The compiled core of tplsd.
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -535,6 +597,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(spec_json, m)?)?;
     m.add_function(wrap_pyfunction!(rasterize, m)?)?;
     m.add_function(wrap_pyfunction!(match_pixels, m)?)?;
+    m.add_function(wrap_pyfunction!(set_max_image_pixels, m)?)?;
+    m.add_function(wrap_pyfunction!(max_image_pixels, m)?)?;
     m.add_class::<Detector>()?;
     m.add_class::<Evaluator>()?;
     for (name, e) in [

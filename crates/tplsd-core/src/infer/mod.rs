@@ -377,14 +377,49 @@ impl Detector {
     }
 }
 
-/// Opens an image file, with the file's name in any error.
+/// The default of [`max_image_pixels`]: the size at which PIL refuses an image as a possible
+/// decompression bomb (2 x `PIL.Image.MAX_IMAGE_PIXELS`), about 179 megapixels.
+pub const DEFAULT_MAX_IMAGE_PIXELS: u64 = 178_956_970;
+
+static MAX_IMAGE_PIXELS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(DEFAULT_MAX_IMAGE_PIXELS);
+
+/// The largest image (width x height) [`open_image`] decodes; larger files are refused from their
+/// header, before any pixel memory is allocated.
+pub fn max_image_pixels() -> u64 {
+    MAX_IMAGE_PIXELS.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Sets [`max_image_pixels`] for the whole process (`u64::MAX`: no limit).
+pub fn set_max_image_pixels(pixels: u64) {
+    MAX_IMAGE_PIXELS.store(pixels, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Opens an image file, with the file's name in any error. The header is read first: an image
+/// over [`max_image_pixels`] is refused with [`Error::Image`] before its pixels are decoded, and
+/// the decoder's allocations stay within what that many pixels need.
 pub fn open_image(path: impl AsRef<Path>) -> Result<DynamicImage> {
     let path = path.as_ref();
-    let reader = image::ImageReader::open(path).map_err(|e| Error::io(path, e))?;
-    let reader = reader.with_guessed_format().map_err(|e| Error::io(path, e))?;
-    let mut reader = reader;
-    reader.no_limits();
-    reader.decode().map_err(|e| Error::Image { path: path.to_path_buf(), message: e.to_string() })
+    let image_err = |message: String| Error::Image { path: path.to_path_buf(), message };
+    let reader = || -> Result<_> {
+        let r = image::ImageReader::open(path).map_err(|e| Error::io(path, e))?;
+        r.with_guessed_format().map_err(|e| Error::io(path, e))
+    };
+    let (w, h) = reader()?.into_dimensions().map_err(|e| image_err(e.to_string()))?;
+    let limit = max_image_pixels();
+    if w as u64 * h as u64 > limit {
+        return Err(image_err(format!(
+            "{w} x {h} pixels is over the limit of {limit} pixels (a decompression bomb?); raise it with \
+             set_max_image_pixels (Python: tplsd.set_max_image_pixels) if the image is genuine"
+        )));
+    }
+    let mut r = reader()?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(w);
+    limits.max_image_height = Some(h);
+    // 16 bytes per pixel covers every decoded format (RGBA f32); the margin covers decoder state.
+    limits.max_alloc = Some((w as u64 * h as u64).saturating_mul(16).saturating_add(64 << 20));
+    r.limits(limits);
+    r.decode().map_err(|e| image_err(e.to_string()))
 }
 
 #[cfg(test)]
@@ -396,6 +431,20 @@ mod tests {
         assert_eq!("cpu".parse::<Provider>().unwrap(), Provider::Cpu);
         assert_eq!("cuda:1".parse::<Provider>().unwrap(), Provider::Cuda(1));
         assert!("tpu".parse::<Provider>().is_err());
+    }
+
+    #[test]
+    fn an_image_over_the_pixel_limit_is_refused_from_its_header() {
+        let dir = std::env::temp_dir().join(format!("tplsd-bomb-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("big.png");
+        image::RgbImage::new(300, 200).save(&path).unwrap();
+        set_max_image_pixels(300 * 200 - 1);
+        let e = open_image(&path).unwrap_err();
+        set_max_image_pixels(DEFAULT_MAX_IMAGE_PIXELS);
+        assert!(matches!(e, Error::Image { .. }) && e.to_string().contains("over the limit"), "{e}");
+        assert_eq!(open_image(&path).unwrap().width(), 300);
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

@@ -46,9 +46,12 @@ impl Default for HeatmapConfig {
 impl HeatmapConfig {
     /// Checks the ranges.
     pub fn validate(&self) -> Result<()> {
-        if self.thresholds.is_empty() || self.thresholds.iter().any(|t| t.is_nan()) {
+        // A prediction is kept iff score > t; scores lie in [0, 1], so a threshold of 1 or more
+        // keeps nothing and FH would read 0 without saying why.
+        if self.thresholds.is_empty() || self.thresholds.iter().any(|t| !(0.0..1.0).contains(t)) {
             return Err(Error::InvalidValue(format!(
-                "FH thresholds must be a non-empty list of numbers, got {:?}",
+                "FH thresholds must be a non-empty list of numbers in [0, 1) (a segment is kept iff its score is \
+                 above one), got {:?}",
                 self.thresholds
             )));
         }
