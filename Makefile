@@ -14,7 +14,7 @@ install:
 # torch (CPU use of the PyPI wheel) backs the reference checks and the training package.
 install-test: install
 	$(PIP) install -q "pytest>=7" "hypothesis>=6" "matplotlib>=3.5" scipy pyedgeeval line-seg-eval \
-		opencv-python-headless torch torchvision onnx onnxscript tensorboard
+		opencv-python-headless "dask[distributed]" torch torchvision onnx onnxscript tensorboard
 
 demo: install
 	tplsd detect examples/room.png --draw out/ --json out/room.json

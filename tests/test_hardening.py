@@ -218,3 +218,24 @@ def test_cli_detect_says_when_it_skips_subfolders_and_recurses_on_request(tmp_pa
     assert "1 subfolder(s) not searched" in out.err and "x.png" not in out.out
     assert main(["detect", str(tmp_path), "--recursive"]) == 0
     assert "x.png" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("engine", ["pool", "dask"])
+def test_parallel_example_over_a_folder(engine, tmp_path):
+    """examples/parallel.py (README, "Many images in parallel") gives the results of a plain loop."""
+    if engine == "dask":
+        from conftest import require
+
+        require("distributed")
+    import json
+
+    for name in ("a.png", "b.png", "c.png"):
+        (tmp_path / name).write_bytes(EXAMPLE.read_bytes())
+    out = tmp_path / "out.json"
+    p = subprocess.run([sys.executable, str(EXAMPLE.parent / "parallel.py"), str(tmp_path), "--engine", engine,
+                        "--workers", "2", "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    got = json.loads(out.read_text())
+    det = tplsd.Detector(threads=1)
+    want = [{**det(p).to_dict(), "filename": p.name} for p in sorted(tmp_path.glob("*.png"))]
+    assert got == want
