@@ -6,7 +6,7 @@ PIP := $(PYTHON) -m pip
 SHARED ?= $(abspath ../shared)
 export TPLSD_SHARED := $(SHARED)
 
-.PHONY: install install-test demo test test-rust test-python lint bench default-model
+.PHONY: install install-test demo test test-rust test-readme test-python lint bench default-model
 
 install:
 	$(PIP) install -q .
@@ -23,7 +23,11 @@ lint:
 	cargo fmt --all --check
 	cargo clippy --workspace --all-targets -- -D warnings
 
-test-rust:
+# The README's Rust blocks as a crate of their own (a user's view: tplsd-core its only dependency).
+test-readme:
+	cargo run -q --manifest-path tests/readme_crate/Cargo.toml --target-dir target
+
+test-rust: test-readme
 	cargo test --workspace
 	cargo test -p tplsd-core --features default-model --test default_model
 	cargo bench --no-run --workspace
