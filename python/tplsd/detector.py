@@ -138,7 +138,8 @@ def _as_array(image: Any) -> np.ndarray:
     if a.dtype.byteorder not in ("=", "|") and a.dtype.byteorder != ("<" if np.little_endian else ">"):
         a = a.astype(a.dtype.newbyteorder("="))
     if a.dtype == np.float64 or a.dtype == np.float16:
-        a = a.astype(np.float32)
+        with np.errstate(over="ignore"):  # a value beyond float32 becomes inf, which the core refuses
+            a = a.astype(np.float32)
     if a.dtype not in (np.uint8, np.uint16, np.float32):
         raise _core.InvalidValueError(f"image array has dtype {a.dtype}; expected uint8, uint16 or float (0..1)")
     return a

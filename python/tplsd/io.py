@@ -42,6 +42,8 @@ def _read_json(path: Path):
         raise _core.TplsdIOError(f"{path}: {e.strerror or e}") from None
     except json.JSONDecodeError as e:
         raise _core.FormatError(f"{path}: invalid JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
+    except UnicodeDecodeError as e:  # found by tests/test_fuzz_readers.py
+        raise _core.FormatError(f"{path}: not UTF-8 text (byte {e.start}), so not JSON") from None
 
 
 def _entries(data, path: Path) -> list:
@@ -69,8 +71,12 @@ def load_ground_truth(path: os.PathLike) -> List[Record]:
         if "lines" in e:
             lines = e["lines"]
         elif "junctions" in e and "edges_positive" in e:
-            j = np.asarray(e["junctions"], dtype=np.float64).reshape(-1, 2)
-            edges = np.asarray(e["edges_positive"], dtype=np.int64).reshape(-1, 2)
+            try:  # ragged, non-numeric or odd-sized lists (found by tests/test_fuzz_readers.py)
+                j = np.asarray(e["junctions"], dtype=np.float64).reshape(-1, 2)
+                edges = np.asarray(e["edges_positive"], dtype=np.int64).reshape(-1, 2)
+            except (TypeError, ValueError, OverflowError) as err:
+                raise _core.FormatError(f"{where}: junctions must be (N, 2) numbers and edges_positive (M, 2) "
+                                        f"indices ({err})") from None
             if edges.size and (edges.min() < 0 or edges.max() >= len(j)):
                 raise _core.FormatError(f"{where}: edges_positive refers to a junction that does not exist")
             lines = np.concatenate([j[edges[:, 0]], j[edges[:, 1]]], axis=1) if edges.size else np.zeros((0, 4))
@@ -122,12 +128,14 @@ def _load_lcnn_npz(path: Path, ground_truth: List[Record]) -> List[Record]:
         g = ground_truth[int(f.stem)] if numeric and int(f.stem) < len(ground_truth) else by_stem.get(f.stem)
         if g is None:
             raise _core.FormatError(f"{f}: no ground truth image matches this file")
-        try:
-            z = np.load(f)
-            lines, scores = np.asarray(z["lines"], np.float64), np.asarray(z["score"], np.float64)
-        except (OSError, ValueError, KeyError) as e:
-            raise _core.FormatError(f"{f}: not an L-CNN prediction file ({e})") from None
-        lines = lines.reshape(-1, 2, 2)
+        try:  # np.load raises zip, pickle and value errors of many kinds for a foreign file
+            with open(f, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # our handle: closed on errors too
+                lines, scores = np.asarray(z["lines"], np.float64), np.asarray(z["score"], np.float64).reshape(-1)
+            lines = lines.reshape(-1, 2, 2)
+        except Exception as e:
+            raise _core.FormatError(f"{f}: not an L-CNN prediction file ({type(e).__name__}: {e})") from None
+        if len(lines) != len(scores):
+            raise _core.FormatError(f"{f}: {len(lines)} lines but {len(scores)} scores")
         lines, scores = _strip_cyclic_padding(lines, scores)
         sx, sy = g["width"] / 128.0, g["height"] / 128.0
         xy = np.stack([lines[:, 0, 1] * sx, lines[:, 0, 0] * sy, lines[:, 1, 1] * sx, lines[:, 1, 0] * sy], axis=1)
@@ -149,10 +157,10 @@ def _load_york(path: Path) -> List[Record]:
     out = []
     for m in mats:
         name = m.name[: -len("LinesAndVP.mat")]
-        try:
+        try:  # scipy raises index, value, type and OS errors for a foreign or truncated file
             raw = np.asarray(loadmat(m)["lines"], np.float64)
-        except (OSError, ValueError, KeyError) as e:
-            raise _core.FormatError(f"{m}: not a YorkUrban lines file ({e})") from None
+        except Exception as e:
+            raise _core.FormatError(f"{m}: not a YorkUrban lines file ({type(e).__name__}: {e})") from None
         if raw.ndim != 2 or raw.shape[1] != 2 or len(raw) % 2:
             raise _core.FormatError(f"{m}: 'lines' has shape {raw.shape}; expected (2N, 2)")
         lines = np.concatenate([raw[0::2], raw[1::2]], axis=1)

@@ -399,10 +399,16 @@ pub fn set_max_image_pixels(pixels: u64) {
 /// the decoder's allocations stay within what that many pixels need.
 pub fn open_image(path: impl AsRef<Path>) -> Result<DynamicImage> {
     let path = path.as_ref();
-    let image_err = |message: String| Error::Image { path: path.to_path_buf(), message };
-    let reader = || -> Result<_> {
-        let r = image::ImageReader::open(path).map_err(|e| Error::io(path, e))?;
-        r.with_guessed_format().map_err(|e| Error::io(path, e))
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    decode_image(&bytes, path)
+}
+
+/// Decodes an image held in memory (any format the `image` crate reads here) as [`open_image`]
+/// does; `origin` names it in errors.
+pub fn decode_image(bytes: &[u8], origin: &Path) -> Result<DynamicImage> {
+    let image_err = |message: String| Error::Image { path: origin.to_path_buf(), message };
+    let reader = || {
+        image::ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().map_err(|e| Error::io(origin, e))
     };
     let (w, h) = reader()?.into_dimensions().map_err(|e| image_err(e.to_string()))?;
     let limit = max_image_pixels();

@@ -1,0 +1,39 @@
+//! decode(): random map shapes, values and decoder settings give segments or an error, never a
+//! panic, and the segments are finite.
+#![no_main]
+use libfuzzer_sys::fuzz_target;
+use tplsd_core::ndarray::{Array2, Array3};
+use tplsd_core::{DecodeConfig, Maps, decode};
+
+include!("bytes.rs");
+
+fuzz_target!(|data: &[u8]| {
+    let mut b = Bytes(data);
+    let (h, w) = (b.u8() as usize % 40, b.u8() as usize % 40);
+    let with_line = b.u8() % 2 == 0;
+    let mut cfg = DecodeConfig::tplsd();
+    cfg.alpha = b.value();
+    cfg.logits = b.u8() % 2 == 0;
+    cfg.nms_kernel = b.u8() as usize % 12;
+    cfg.threshold = b.value();
+    cfg.top_k = if b.u8() % 2 == 0 { None } else { Some(b.u8() as usize) };
+    cfg.min_length = b.value();
+    cfg.dedupe = b.value().abs() % 8.0;
+    cfg.snap = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
+    cfg.extend = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
+    cfg.trim = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
+    cfg.merge = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
+    cfg.merge_weight = b.value();
+    cfg.scale = [b.value(), b.value()];
+    cfg.clip = b.u8() % 2 == 0;
+    cfg.canonical_order = b.u8() % 2 == 0;
+    let root = Array2::from_shape_fn((h, w), |_| b.value());
+    let disp = Array3::from_shape_fn((4, h, w), |_| b.value());
+    let line = Array2::from_shape_fn((h, w), |_| b.value());
+    let Ok(maps) = Maps::new(root.view(), disp.view(), with_line.then(|| line.view())) else { return };
+    if let Ok(segs) = decode(&maps, &cfg) {
+        for s in segs {
+            assert!(s.start.is_finite() && s.end.is_finite() && s.score.is_finite(), "{s:?} from {cfg:?}");
+        }
+    }
+});
