@@ -1,7 +1,8 @@
 """Compare tplsd's default model with OpenCV's LSD and the pretrained M-LSD tiny, with tplsd's own
 evaluator, on the 49 real Wireframe test images and on a held-out synthetic set.
 
-    python benches/compare_models.py [--shared ../shared] [--model MODEL.onnx] [--out out/compare]
+    python benches/compare_models.py [--shared ../shared] [--model MODEL.onnx] [--previous OLD.onnx]
+                                     [--out out/compare]
 
 Per method and data set: sAP5/10/15, LAP, FH and APH, the average number of segments, and CPU
 frames per second (median over the images of preprocessing + inference + decoding; image files are
@@ -12,7 +13,9 @@ decoded beforehand). All methods see the same RGB images:
 - OpenCV LSD: ``cv2.createLineSegmentDetector(LSD_REFINE_ADV)`` on the grey image resized to
   320x320 as in the TP-LSD paper, lines scaled back; score = nfa / (nfa + 10), a monotone map of its
   -log10(NFA) into [0, 1) (sAP and LAP only use the order; FH sweeps 99 thresholds);
-- M-LSD tiny 320 and 512 from ``../shared/models/mlsd`` with ``--threshold 0.01 --min-length 10``.
+- M-LSD tiny 320 and 512 and M-LSD large 512 (the default model's teacher) from
+  ``../shared/models/mlsd`` with ``--threshold 0.01 --min-length 10``;
+- with ``--previous OLD.onnx``, a previous default model, decoded as the default is.
 
 The synthetic set is scenes 2,000,000,000 onwards, which no training run draws (training uses
 scene numbers from 0, validation from 1,000,000,000). Writes ``table.md``, ``results.json``, the
@@ -102,6 +105,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--shared", default=os.environ.get("TPLSD_SHARED", "../shared"))
     ap.add_argument("--model", default=None, help="default: the packaged model")
+    ap.add_argument("--previous", default=None, help="a previous default model to compare with (a row of its own), "
+                                                     "e.g. git show HEAD~1:python/tplsd/models/default.onnx > prev.onnx")
     ap.add_argument("--threshold", type=float, default=0.01)
     ap.add_argument("--synth-count", type=int, default=100)
     ap.add_argument("--out", default="out/compare")
@@ -119,7 +124,13 @@ def main():
         "OpenCV LSD (320)": lsd_method(),
         "M-LSD tiny (320)": detector_method(mlsd / "mlsd_tiny_320_maps.onnx", "mlsd", threshold=0.01, min_length=10),
         "M-LSD tiny (512)": detector_method(mlsd / "mlsd_tiny_512_maps.onnx", "mlsd", threshold=0.01, min_length=10),
+        # the teacher of the default model: the ceiling of what it can teach
+        "M-LSD large (512, teacher)": detector_method(mlsd / "mlsd_large_512_maps.onnx", "mlsd", threshold=0.01,
+                                                     min_length=10),
     }
+    if args.previous:
+        methods = {"tplsd default (320)": methods.pop("tplsd default (320)"),
+                   "previous default (320)": detector_method(args.previous, threshold=args.threshold), **methods}
     gt_real = load_ground_truth(shared / "data" / "wireframe" / "test49.json")
     img_real = [np.asarray(Image.open(shared / "data" / "wireframe" / "images" / g["filename"]).convert("RGB"))
                 for g in gt_real]

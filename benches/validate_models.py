@@ -2,6 +2,7 @@
 stages and decoding were chosen (MODEL_CARD.md), without touching any real image.
 
     python benches/validate_models.py MODEL.onnx [MODEL2.onnx ...] [--count 64] [--out out/validate]
+        [--photos runs/default/labels-val.json --photos-images ../shared/data/photos] [--option KEY=VALUE]
 
 Each model runs through :class:`tplsd.Detector` at its own input size on the validation scenes
 (numbers from 1,000,000,000, which no training run draws and which the trainer validates on),
@@ -10,6 +11,8 @@ to 8 zoom their scenes ("zoomed": a random crop per scene, the same for every mo
 decoded twice at threshold 0.01, so that the metrics see the whole precision-recall curve: as its
 spec decodes ("spec") and with the refinements ``snap``, ``extend``, ``trim``, ``dedupe`` and
 ``merge`` off ("raw").
+``--photos LABELS.json --photos-images DIR`` adds a set of real photos with teacher labels (a
+recipe's validation split: the photos chosen by file name that no stage trains on).
 ``--option KEY=VALUE`` adds decoder options to the "spec" decoding of every model. Prints and
 writes a table (sAP10, LAP, FH per set and decoding) and ``results.json`` under ``--out``.
 """
@@ -73,11 +76,23 @@ def main():
     ap.add_argument("--count", type=int, default=64, help="validation scenes (default 64, as the trainer)")
     ap.add_argument("--option", type=parse_option, action="append", default=[],
                     help="a decoder option for the 'spec' decoding, KEY=VALUE (repeatable)")
+    ap.add_argument("--photos", metavar="LABELS.json", help="also a set of real photos with teacher labels, e.g. a "
+                                                            "recipe's validation split (runs/default/labels-val.json)")
+    ap.add_argument("--photos-images", metavar="DIR", help="the folder --photos names its files in "
+                                                          "(e.g. ../shared/data/photos)")
     ap.add_argument("--out", default="out/validate")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     sets = scenes(args.count)
+    if args.photos:
+        from PIL import Image
+
+        from tplsd.io import load_ground_truth
+
+        gts = load_ground_truth(args.photos)
+        root = Path(args.photos_images or Path(args.photos).parent)
+        sets["photos"] = ([np.asarray(Image.open(root / g["filename"]).convert("RGB")) for g in gts], gts)
     results = {}
     detectors = {}
     for path in args.models:  # every model and option checked before the long part

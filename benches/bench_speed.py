@@ -1,0 +1,59 @@
+"""Time per image of the default model beside M-LSD tiny 320, in one run, through tplsd.Detector
+(Rust preprocessing, ONNX Runtime on the CPU, decoding with each model's shipped options).
+
+    python benches/bench_speed.py [--shared ../shared] [--model MODEL.onnx] [--rounds 5] [--threads 0]
+
+Images: the 49 Wireframe images (decoded beforehand, so file decoding is not timed). The two
+models run interleaved, image by image, so that both see the same machine state; each time is
+the median over ``--rounds`` passes. Prints milliseconds per image, images per second and the
+ratio (issue target: at most 1.5 x M-LSD tiny 320).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+import tplsd
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--shared", default=os.environ.get("TPLSD_SHARED", "../shared"))
+    ap.add_argument("--model", default=None, help="default: the packaged model")
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=0, help="ONNX Runtime threads (0: its choice)")
+    args = ap.parse_args()
+    shared = Path(args.shared)
+    paths = sorted((shared / "data" / "wireframe" / "images").glob("*.png"))
+    if not paths:
+        raise SystemExit(f"no images under {shared}/data/wireframe/images; pass --shared")
+    images = [np.asarray(Image.open(p).convert("RGB")) for p in paths]
+    ours = tplsd.Detector(args.model, threads=args.threads)
+    peer = tplsd.Detector(shared / "models" / "mlsd" / "mlsd_tiny_320_maps.onnx", "mlsd", threads=args.threads)
+    for img in images[:3]:  # warm-up
+        ours(img), peer(img)
+    times = {"ours": [], "peer": []}
+    for _ in range(args.rounds):
+        for img in images:
+            for key, det in (("ours", ours), ("peer", peer)):
+                t = time.perf_counter()
+                det(img)
+                times[key].append(time.perf_counter() - t)
+    med = {k: statistics.median(v) * 1e3 for k, v in times.items()}
+    fam = ours.spec["family"]
+    print(f"{len(images)} images x {args.rounds} rounds, ONNX Runtime threads {args.threads or 'default'}")
+    print(f"{'model':<28} {'ms/image':>9} {'images/s':>9}")
+    print(f"{fam + ' ' + str(ours.input_size[0]):<28} {med['ours']:>9.1f} {1e3 / med['ours']:>9.1f}")
+    print(f"{'M-LSD tiny 320':<28} {med['peer']:>9.1f} {1e3 / med['peer']:>9.1f}")
+    print(f"ratio {med['ours'] / med['peer']:.2f} x M-LSD tiny 320 (target <= 1.5)")
+
+
+if __name__ == "__main__":
+    main()
