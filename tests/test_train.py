@@ -24,7 +24,7 @@ def test_every_variant_gives_maps_at_its_stride(name):
     with torch.no_grad():
         o = m(torch.rand(2, 3, 64, 64))
     s = 64 // m.cfg.stride
-    assert m.cfg.stride == (4 if name == "hg" else 1)
+    assert m.cfg.stride == {"hg": 4, "mobile": 2}.get(name, 1)
     assert {k: tuple(v.shape) for k, v in o.items()} == {"root": (2, 1, s, s), "disp": (2, 4, s, s), "line": (2, 1, s, s)}
     assert 0 < float(o["root"].min()) and float(o["root"].max()) < 1
 
@@ -91,7 +91,7 @@ def test_losses():
     assert float(weighted_bce(pred, target)) > 3 * float(torch.nn.functional.binary_cross_entropy(pred, target))
 
 
-@pytest.mark.parametrize("name", ["tiny", "lite", "res34", "hg"])
+@pytest.mark.parametrize("name", ["tiny", "lite", "res34", "hg", "mobile"])
 def test_exported_model_runs_from_rust_like_pytorch(name, tmp_path):
     torch.manual_seed(0)
     m = create_model(name, input_size=128).eval()
@@ -175,3 +175,31 @@ def test_tiny_learns_a_few_scenes_and_exports(tmp_path):
     assert len(r) == len(ours[0]) >= 3
     np.testing.assert_allclose(r.lines, ours[0], atol=1e-3)
     np.testing.assert_allclose(r.scores, ours[1], atol=1e-5)
+
+
+def test_mobile_encoder_loads_mlsd_tiny_and_exports_with_deformconv(mlsd_dir, tmp_path):
+    """The `mobile` network takes M-LSD tiny's MobileNetV2 weights (REFERENCE 2b): every encoder
+    tensor from the .pth, the 4-channel first conv fed RGB normalised as x / 127.5 - 1 plus the
+    constant channel; it exports with DeformConv and the `mobile` preprocessing in its spec."""
+    import onnx
+
+    from tplsd.train.models import MobileEncoder, load_mobile_encoder
+
+    m = create_model("mobile", input_size=128).eval()
+    state = torch.load(mlsd_dir / "mlsd_tiny_512_fp32.pth", map_location="cpu", weights_only=True)
+    assert load_mobile_encoder(m, mlsd_dir / "mlsd_tiny_512_fp32.pth") == len(m.encoder.features.state_dict())
+    w = state["backbone.features.0.0.weight"]
+    assert torch.equal(m.encoder.features[0][0].weight, w) and w.shape[1] == 4
+    # the appended channel is M-LSD's channel of ones after its normalisation
+    x = torch.rand(1, 3, 32, 32) * 2 - 1
+    feats = m.encoder(x)
+    assert [f.shape[1] for f in feats] == [16, 24, 32, 64] and MobileEncoder.ONES == pytest.approx(1 / 127.5 - 1)
+    spec = export_onnx(m, tmp_path / "m.onnx")
+    assert spec["family"] == "mobile" and spec["resize"] == "area" and spec["color"] == "rgb"
+    assert spec["normalize"] == {"mean_std": {"mean": [0.5] * 3, "std": [0.5] * 3}}
+    ops = {n.op_type for n in onnx.load(str(tmp_path / "m.onnx")).graph.node}
+    assert "DeformConv" in ops
+    with pytest.raises(ValueError, match="not M-LSD tiny"):
+        bad = tmp_path / "bad.pth"
+        torch.save({"backbone.features.0.0.weight": torch.zeros(1)}, bad)
+        load_mobile_encoder(m, bad)

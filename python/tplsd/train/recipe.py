@@ -127,8 +127,9 @@ def stage_config(recipe: Dict[str, Any], k: int, out: Path) -> Dict[str, Any]:
 
 
 def run(name_or_path: str, shared: str, out: Optional[str] = None, export: Optional[str] = None,
-        overrides=(), progress: bool = True) -> Path:
-    """Run (or resume) a recipe; returns the exported ONNX file."""
+        overrides=(), progress: bool = True) -> Optional[Path]:
+    """Run (or resume) a recipe; returns the exported ONNX file, or None when a stage stopped early
+    (``run.max_steps``): the same call resumes it."""
     from .trainer import _merge, load_config, train
 
     out_dir = Path(out or f"runs/{Path(name_or_path).stem}")
@@ -151,7 +152,9 @@ def run(name_or_path: str, shared: str, out: Optional[str] = None, export: Optio
         print(f"recipe stage {k + 1}/{len(recipe['stage'])}: {st['name']}", file=sys.stderr)
         train(cfg, stage_dir, last if last.exists() else None, progress=progress)
         if not _finished(last, cfg):
-            raise SystemExit(f"stage {st['name']!r} stopped early (run.max_steps); run the same command to resume")
+            print(f"stage {st['name']!r} stopped early (run.max_steps); run the same command to resume",
+                  file=sys.stderr)
+            return None
         (stage_dir / "done").write_text("")
     return run_export(recipe, out_dir, export)
 

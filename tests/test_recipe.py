@@ -1,0 +1,169 @@
+"""Real-photo training: teacher labels (tplsd label), data mixtures, crops, and a recipe that
+labels, trains in stages, resumes and exports in one command."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from conftest import require
+from tplsd.cli import main
+
+torch = require("torch")
+
+from tplsd.train.data import Augment, LineDataset, MixDataset, SynthDataset, make_sample  # noqa: E402
+from tplsd.train.recipe import load_recipe, split_by_name  # noqa: E402
+
+
+@pytest.fixture()
+def photos(wireframe, tmp_path):
+    """Six real photos in two folders (labelled by a teacher; their own labels are never read)."""
+    d = tmp_path / "photos"
+    paths = sorted((wireframe / "images").glob("*.png"))[:6]
+    for i, p in enumerate(paths):
+        (d / ("a" if i % 2 else "b")).mkdir(parents=True, exist_ok=True)
+        shutil.copy(p, d / ("a" if i % 2 else "b") / p.name)
+    return d
+
+
+def test_label_is_deterministic_and_skips_unreadable_files_by_name(photos, mlsd_dir, tmp_path, capsys):
+    (photos / "a" / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n not an image")
+    teacher = str(mlsd_dir / "mlsd_tiny_320_maps.onnx")
+    args = [str(photos), "--model", teacher, "--spec", "mlsd", "--threshold", "0.2", "--min-length", "5"]
+    assert main(["label", *args, "--out", str(tmp_path / "one.json")]) == 1  # one file unreadable
+    err = capsys.readouterr().err
+    assert "broken.png" in err and "skipped" in err and "label" in err  # named, and the progress bar ran
+    assert main(["label", *args, "--out", str(tmp_path / "two.json")]) == 1
+    one, two = (json.loads((tmp_path / f).read_text()) for f in ("one.json", "two.json"))
+    assert one == two and len(one) == 6  # the six readable photos, subfolders included
+    assert all(r["filename"].startswith(("a/", "b/")) for r in one)
+    assert all(len(r["lines"]) > 5 and r["width"] > 0 for r in one)
+    # the labels are ground truth that the trainer and the evaluator read
+    ds = LineDataset(tmp_path / "one.json", photos, input_size=64, map_stride=2, spec="mobile")
+    assert ds[0]["root"].shape == (32, 32)
+    assert main(["eval", "--gt", str(tmp_path / "one.json"), "--pred", str(tmp_path / "one.json")]) == 2  # no scores
+    assert main(["label", str(photos), "--model", teacher, "--out", str(tmp_path / "none" / "x.json")]) == 2
+
+
+def test_split_by_name_depends_on_the_files_alone():
+    recs = [{"filename": f"f{i}.jpg"} for i in range(400)]
+    train, val = split_by_name(recs, 0.1)
+    assert 20 < len(val) < 60 and len(train) + len(val) == 400
+    again = split_by_name(list(reversed(recs[:200])), 0.1)[1]
+    assert {r["filename"] for r in again} == {r["filename"] for r in val if int(r["filename"][1:-4]) < 200}
+
+
+def test_crops_keep_the_inference_scale_and_clip_the_lines():
+    img = np.zeros((100, 100, 3), np.uint8)
+    lines = np.array([[10, 50, 90, 50]], np.float32)
+    full = make_sample(img, lines, 64, 32, spec="mobile")
+    crop = make_sample(img, lines, 64, 32, spec="mobile", crop=32, rng=np.random.default_rng(3))
+    assert crop["image"].shape == (3, 32, 32) and crop["root"].shape == (16, 16)
+    assert full["lines"][0].tolist() == pytest.approx([6.4, 32, 57.6, 32])
+    for l in crop["lines"]:  # the same line, cut to the window: same slope, inside [0, 32]
+        assert 0 <= min(l) and max(l) <= 32 and l[1] == pytest.approx(l[3])
+
+
+def test_mixture_draws_by_weight_and_repeats_after_a_resume(tmp_path):
+    a = SynthDataset(4, 48, seed=1, map_stride=2, spec="mobile", augment=Augment(photometric=0.3, crop=32))
+    b = SynthDataset(4, 48, seed=9, map_stride=2, spec="mobile")
+    mix = MixDataset([a, b], [3, 1], 200, seed=5)
+    picks = [mix.pick(i)[0] for i in range(200)]
+    assert 0.6 < picks.count(0) / 200 < 0.9
+    mix.set_epoch(2)
+    x = mix[7]
+    again = MixDataset([a, b], [3, 1], 200, seed=5)
+    again.set_epoch(2)
+    np.testing.assert_array_equal(again[7]["image"], x["image"])
+    with pytest.raises(ValueError, match="weights"):
+        MixDataset([a], [-1], 5)
+
+
+def _toy_recipe(tmp_path, photos, shared):
+    text = f"""
+[label]
+model = "{{shared}}/models/mlsd/mlsd_tiny_320_maps.onnx"
+spec = "mlsd"
+images = "{photos}"
+threshold = 0.2
+min_length = 5
+val_fraction = 0.34
+
+[[stage]]
+name = "first"
+[stage.config.model]
+name = "mobile"
+input_size = 64
+encoder_init = "{{shared}}/models/mlsd/mlsd_tiny_512_fp32.pth"
+freeze_encoder_bn = true
+[stage.config.data]
+val = "{{labels_val}}"
+val_images = "{{photos}}"
+mix_length = 8
+mix = [{{ source = "{{labels_train}}", images = "{{photos}}", weight = 0.75 }}, {{ source = "synth", weight = 0.25 }}]
+[stage.config.augment]
+crop = 48
+photometric = 0.3
+[stage.config.optim]
+epochs = 2
+milestones = [1]
+batch_size = 4
+encoder_lr_scale = 0.3
+[stage.config.run]
+workers = 0
+val_every = 1
+checkpoint_every = 1
+
+[[stage]]
+name = "second"
+init = "previous"
+[stage.config.model]
+name = "mobile"
+input_size = 64
+[stage.config.data]
+train = "{{labels_train}}"
+train_images = "{{photos}}"
+val = ""
+[stage.config.optim]
+epochs = 1
+batch_size = 2
+[stage.config.run]
+workers = 0
+
+[export]
+family = "toy"
+[export.decode]
+merge = 1.5
+"""
+    path = tmp_path / "toy.toml"
+    path.write_text(text)
+    return path
+
+
+def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, capsys):
+    import tplsd
+
+    recipe = _toy_recipe(tmp_path, photos, shared)
+    out = tmp_path / "run"
+    base = ["train", "--recipe", str(recipe), "--shared", str(shared), "--out", str(out)]
+    # a time-boxed first call stops resumably inside stage one ...
+    assert main(base + ["--set", "run.max_steps=1"]) == 0
+    assert "stopped early" in capsys.readouterr().err
+    assert (out / "labels-train.json").exists() and not (out / "first" / "done").exists()
+    # ... and the same command finishes it, the second stage and the export
+    assert main(base) == 0
+    assert (out / "first" / "done").exists() and (out / "second" / "done").exists()
+    ckpt = torch.load(out / "first" / "last.pt", map_location="cpu", weights_only=False)
+    assert ckpt["step"] == 4 and ckpt["epoch"] == 2  # 8 samples / 4 per batch x 2 epochs, the first step kept
+    det = tplsd.Detector(out / "model.onnx")
+    assert det.spec["family"] == "toy" and det.spec["decode"]["merge"] == 1.5 and det.input_size == (64, 64)
+    assert det.spec["normalize"] == {"mean_std": {"mean": [0.5] * 3, "std": [0.5] * 3}}
+    n_train = len(json.loads((out / "labels-train.json").read_text()))
+    n_val = len(json.loads((out / "labels-val.json").read_text()))
+    assert n_train + n_val == 6 and n_val >= 1
+    # the bundled recipe parses and names only known settings
+    r = load_recipe("default", shared=str(shared), out="o", labels_train="t.json", labels_val="v.json")
+    assert r["stage"][0]["config"]["model"]["name"] == "mobile"
+    assert main(["train", "--recipe", "default", "--config", "tiny"]) == 2
