@@ -124,3 +124,33 @@ def test_a_zip_that_is_not_an_npz_is_a_format_error(tmp_path):
         z.writestr("readme.txt", "hello")
     with pytest.raises(tplsd.FormatError, match="a.npz"):
         load_predictions(d, [{"filename": "a.png", "width": 64, "height": 48, "lines": []}])
+
+
+def test_fuzz_findings_stay_fixed(tmp_path):
+    """Each input the fuzz found raising a non-tplsd error, as a regression test."""
+    from scipy.io import savemat  # noqa: F401  (the .mat reader needs scipy)
+
+    bad_json = tmp_path / "latin1.json"
+    bad_json.write_bytes(b"\x80")
+    with pytest.raises(tplsd.FormatError, match="not UTF-8"):
+        load_ground_truth(bad_json)
+    ragged = tmp_path / "hawp.json"
+    ragged.write_text(json.dumps([{"filename": "a", "width": 4, "height": 4, "junctions": [[1.0]],
+                                   "edges_positive": [[0, 0]]}]))
+    with pytest.raises(tplsd.FormatError, match="junctions must be"):
+        load_ground_truth(ragged)
+    d = tmp_path / "npz"
+    d.mkdir()
+    (d / "000000.npz").write_bytes(b"PK\x03\x04 not a zip")
+    gt = [{"filename": "a.png", "width": 64, "height": 48, "lines": []}]
+    with pytest.raises(tplsd.FormatError, match="BadZipFile"):
+        load_predictions(d, gt)
+    y = tmp_path / "york"
+    y.mkdir()
+    (y / "P1LinesAndVP.mat").write_bytes(b"MATLAB 5.0 MAT-file" + b"\0" * 20)
+    with pytest.raises(tplsd.FormatError, match="not a YorkUrban lines file"):
+        load_ground_truth(y)
+    from tplsd.detector import _as_array
+
+    with pytest.raises(tplsd.NonFiniteError):
+        _core.preprocess(_as_array(np.full((2, 2), 1e39)), "mobile", (4, 4))
