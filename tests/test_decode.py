@@ -142,11 +142,14 @@ def test_bad_inputs_raise_clear_errors():
         tplsd.decode_batch(np.zeros((2, 8, 8), np.float32), disp[None])
     with pytest.raises(tplsd.InvalidValueError, match="dtype"):
         tplsd.decode(root.astype(str), disp)
-    # Infinities are ordered values: no error, no crash.
+    # Infinite scores are refused (a score of inf would rank above every real one); as logits
+    # they are ordinary: sigmoid(inf) = 1.
     inf = root.copy()
     inf[2, 2] = np.inf
-    lines, scores = tplsd.decode(inf, disp)
-    assert scores[0] == np.inf
+    with pytest.raises(tplsd.NonFiniteError, match="root map is inf at row 2, column 2"):
+        tplsd.decode(inf, disp)
+    lines, scores = tplsd.decode(inf, disp, logits=True)
+    assert scores[0] == 1.0
     assert tplsd.decode(np.zeros((0, 4), np.float32), np.zeros((4, 0, 4), np.float32))[0].shape == (0, 4)
 
 
