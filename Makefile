@@ -1,12 +1,13 @@
 # The two commands of the README:
 #   make demo   installs tplsd and runs `tplsd detect` on an example image, writing the overlay
 #   make test   installs what the tests need and runs every check (CI runs this)
+SHELL := /bin/bash
 PYTHON ?= python3
 PIP := $(PYTHON) -m pip
 SHARED ?= $(abspath ../shared)
 export TPLSD_SHARED := $(SHARED)
 
-.PHONY: install install-test demo test test-rust test-readme test-python lint bench default-model
+.PHONY: install install-test demo test test-rust test-readme test-python lint bench default-model fuzz fuzz-smoke
 
 install:
 	$(PIP) install -q .
@@ -36,7 +37,22 @@ test-python:
 	$(PYTHON) -m pytest tests
 	$(PYTHON) -m pytest --doctest-modules --pyargs tplsd -q
 
-test: install-test lint test-rust test-python
+# Fuzzing (nightly toolchain, cargo-fuzz): a short smoke of each target over its committed corpus,
+# about 20 s each. `make fuzz FUZZ_SECONDS=600` fuzzes for longer.
+FUZZ_TARGETS := decode image spec metrics
+FUZZ_SECONDS ?= 20
+fuzz-smoke:
+	cargo fuzz --version >/dev/null 2>&1 || cargo install -q cargo-fuzz --version 0.13.2 --locked
+	cargo +nightly fuzz build -O
+	for t in $(FUZZ_TARGETS); do \
+		cargo +nightly fuzz run -O $$t fuzz/corpus/$$t -- -max_total_time=$(FUZZ_SECONDS) -max_len=4096 \
+			-rss_limit_mb=2048 -print_final_stats=1 2>&1 | grep -E "stat::number_of_executed_units|ERROR|panicked|Done" ; \
+		test $${PIPESTATUS[0]} -eq 0 || exit 1; \
+	done
+fuzz: FUZZ_SECONDS = 600
+fuzz: fuzz-smoke
+
+test: install-test lint test-rust test-python fuzz-smoke
 
 bench:
 	cargo bench --workspace

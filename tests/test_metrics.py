@@ -208,7 +208,8 @@ def test_questionable_input_is_counted_not_dropped_silently():
     p = [{"filename": "a.png", "lines": [[1, 2, 30, 40], [7, 7, 7, 7], [0, 0, 500, 3]], "scores": [0.9, 1.5, 0.2]},
          {"filename": "b.png", "lines": [[1, 1, 20, 20]], "scores": [0.5]},
          {"filename": "zzz.png", "lines": [[1, 1, 20, 20]], "scores": [0.5]}]
-    r = M.evaluate(p, g)
+    with pytest.warns(UserWarning, match="1 of 3 prediction records match no ground-truth filename"):
+        r = M.evaluate(p, g)
     w = r["warnings"]
     assert (w["zero_length_gt"], w["zero_length_pred"], w["outside_image"], w["score_out_of_range"], w["images_without_gt"]) == (1, 1, 1, 1, 1)
     assert r["unmatched"] == {"pred_without_gt": ["zzz.png"], "gt_without_pred": ["c.png"]}
