@@ -315,7 +315,8 @@ fn score_row(maps: &Maps, cfg: &DecodeConfig, y: usize, out: &mut [f32]) -> Resu
     if out.iter().map(|v| !v.is_finite() as u32).sum::<u32>() > 0 {
         let x = out.iter().position(|v| !v.is_finite()).expect("a non-finite score was counted");
         let r = maps.root[[y, x]];
-        let (which, v) = if !f(r).is_finite() { ("root", r) } else { ("line", maps.line.as_ref().map_or(r, |l| l[[y, x]])) };
+        let (which, v) =
+            if !f(r).is_finite() { ("root", r) } else { ("line", maps.line.as_ref().map_or(r, |l| l[[y, x]])) };
         return Err(Error::NonFinite(format!("{which} map is {v} at row {y}, column {x}")));
     }
     Ok(())

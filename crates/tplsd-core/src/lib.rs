@@ -11,9 +11,9 @@ pub mod segment;
 pub use decode::{DecodeConfig, Maps, Peak, decode, decode_batch, peaks};
 pub use error::{Error, Result};
 pub use infer::{Detector, ModelSpec};
-pub use segment::Segment;
 /// The `ndarray` version tplsd-core is built with, so users need not match it in their own manifest.
 pub use ndarray;
+pub use segment::Segment;
 
 /// The repository README's Rust examples, compiled and run as doctests.
 #[cfg(doctest)]

@@ -302,8 +302,9 @@ impl Detector {
         provider: &str,
         threads: i64,
     ) -> PyResult<Self> {
-        let threads = usize::try_from(threads)
-            .map_err(|_| InvalidValueError::new_err(format!("threads = {threads}: expected 0 (ONNX Runtime's choice) or more")))?;
+        let threads = usize::try_from(threads).map_err(|_| {
+            InvalidValueError::new_err(format!("threads = {threads}: expected 0 (ONNX Runtime's choice) or more"))
+        })?;
         let mut b = match (model_path, model_bytes) {
             (Some(p), None) => CoreDetector::builder(p),
             (None, Some(bytes)) => CoreDetector::builder_from_bytes(bytes),
@@ -570,10 +571,9 @@ fn preprocess<'py>(
 /// are refused from their header with ImageError (a guard against decompression bombs).
 #[pyfunction]
 fn set_max_image_pixels(pixels: i64) -> PyResult<()> {
-    let p = u64::try_from(pixels)
-        .ok()
-        .filter(|&p| p > 0)
-        .ok_or_else(|| InvalidValueError::new_err(format!("max image pixels = {pixels}: expected a positive number")))?;
+    let p = u64::try_from(pixels).ok().filter(|&p| p > 0).ok_or_else(|| {
+        InvalidValueError::new_err(format!("max image pixels = {pixels}: expected a positive number"))
+    })?;
     infer::set_max_image_pixels(p);
     Ok(())
 }

@@ -407,9 +407,8 @@ pub fn open_image(path: impl AsRef<Path>) -> Result<DynamicImage> {
 /// does; `origin` names it in errors.
 pub fn decode_image(bytes: &[u8], origin: &Path) -> Result<DynamicImage> {
     let image_err = |message: String| Error::Image { path: origin.to_path_buf(), message };
-    let reader = || {
-        image::ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().map_err(|e| Error::io(origin, e))
-    };
+    let reader =
+        || image::ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().map_err(|e| Error::io(origin, e));
     let (w, h) = reader()?.into_dimensions().map_err(|e| image_err(e.to_string()))?;
     let limit = max_image_pixels();
     if w as u64 * h as u64 > limit {
