@@ -239,3 +239,19 @@ def test_parallel_example_over_a_folder(engine, tmp_path):
     det = tplsd.Detector(threads=1)
     want = [{**det(p).to_dict(), "filename": p.name} for p in sorted(tmp_path.glob("*.png"))]
     assert got == want
+
+
+def test_cargo_fuzz_findings_stay_fixed():
+    """fuzz/fuzz_targets: decode's endpoints overflowing f32, and FH on a huge claimed image size
+    (a failed allocation that aborted the process), are errors now."""
+    root = np.zeros((4, 4), np.float32)
+    root[1, 1] = 0.9
+    disp = np.zeros((4, 4, 4), np.float32)
+    disp[1, 1, 1] = 3e38
+    with pytest.raises(tplsd.NonFiniteError, match="overflow"):
+        tplsd.decode(root, disp, scale=(8.0, 16.0), clip=False)
+    g = [{"filename": "big.png", "width": 1e12, "height": 1e12, "lines": [[0, 0, 5, 5]]}]
+    p = [{"filename": "big.png", "lines": [[0, 0, 5, 5]], "scores": [0.5]}]
+    with pytest.raises(tplsd.InvalidValueError, match="big.png: image size"):
+        M.evaluate(p, g)
+    assert M.evaluate(p, g, metrics=("sap",))["sAP10"] == 100.0  # sAP needs no raster

@@ -576,19 +576,24 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
     }
     let [sx, sy] = cfg.scale;
     let inside = |v: glam::Vec2| v.x >= 0.0 && v.y >= 0.0 && v.x <= bw && v.y <= bh;
-    let out = kept
-        .into_iter()
+    kept.into_iter()
         .map(|m| {
             let mut s = Segment::new(m.start.x * sx, m.start.y * sy, m.end.x * sx, m.end.y * sy, m.score);
+            // Finite displacements can still overflow f32 once added and scaled (found by fuzzing).
+            if !(s.start.is_finite() && s.end.is_finite()) {
+                return Err(Error::NonFinite(format!(
+                    "a segment's endpoints overflow: {:?} to {:?} map pixels at scale {:?}",
+                    m.start, m.end, cfg.scale
+                )));
+            }
             if cfg.clip && !(inside(s.start) && inside(s.end)) {
                 // The root point lies inside the image, so some part of the segment always does
                 // (and a merged segment contains its best piece, which has a root inside).
                 s = s.clipped(bw, bh).unwrap_or(s);
             }
-            if cfg.canonical_order { s.canonical() } else { s }
+            Ok(if cfg.canonical_order { s.canonical() } else { s })
         })
-        .collect();
-    Ok(out)
+        .collect()
 }
 
 /// Directions within this angle count as collinear for [`merge`], in degrees.
@@ -968,6 +973,18 @@ mod tests {
             assert_eq!(keys, want, "n = {n}");
             assert!(keys.iter().all(|&k| [0.0f32, 0.25, 0.5, 1.0, 1e-30, 7.5, f32::INFINITY].contains(&key_score(k))));
         }
+    }
+
+    #[test]
+    fn endpoints_that_overflow_f32_are_an_error() {
+        // Found by fuzz/fuzz_targets/decode.rs: finite, huge displacements times the scale.
+        let mut root = Array2::<f32>::zeros((4, 4));
+        root[[1, 1]] = 0.9;
+        let mut disp = Array3::<f32>::zeros((4, 4, 4));
+        disp[[1, 1, 1]] = 3.0e38;
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        let cfg = DecodeConfig { scale: [8.0, 16.0], clip: false, ..DecodeConfig::tplsd() };
+        assert!(matches!(decode(&m, &cfg), Err(Error::NonFinite(e)) if e.contains("overflow")));
     }
 
     #[test]

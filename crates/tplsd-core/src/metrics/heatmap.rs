@@ -260,9 +260,21 @@ impl Matching {
     }
 }
 
+/// The largest image FH rasterises (width x height), as for decoding an image file
+/// ([`crate::infer::DEFAULT_MAX_IMAGE_PIXELS`]): the rasters take about 9 bytes a pixel.
+pub const MAX_PIXELS: f64 = 178_956_970.0;
+
 /// One image's matched and drawn pixel counts at every threshold.
-pub(crate) fn image_counts(c: &Checked, cfg: &HeatmapConfig) -> ImageCounts {
-    let (w, h) = (c.width.round().max(1.0) as usize, c.height.round().max(1.0) as usize);
+pub(crate) fn image_counts(c: &Checked, cfg: &HeatmapConfig) -> Result<ImageCounts> {
+    let (w, h) = (c.width.round().max(1.0), c.height.round().max(1.0));
+    // Found by fuzz/fuzz_targets/metrics.rs: a huge claimed size overflowed the raster's allocation.
+    if w * h > MAX_PIXELS {
+        return Err(Error::InvalidValue(format!(
+            "{}: image size {}x{} is over the {MAX_PIXELS} pixels FH rasterises",
+            c.filename, c.width, c.height
+        )));
+    }
+    let (w, h) = (w as usize, h as usize);
     let mut gt = vec![false; w * h];
     rasterize(&c.gt, w, h, |p, _| gt[p] = true);
     // Predicted pixels with the best score of the segments drawn through them.
@@ -270,7 +282,7 @@ pub(crate) fn image_counts(c: &Checked, cfg: &HeatmapConfig) -> ImageCounts {
     rasterize(&c.pred, w, h, |p, k| best[p] = best[p].max(c.scores[k]));
     let pred: Vec<(f64, usize)> =
         best.iter().enumerate().filter(|(_, s)| s.is_finite()).map(|(p, &s)| (s, p)).collect();
-    count_matches(&gt, pred, w, h, cfg.max_dist, &cfg.thresholds)
+    Ok(count_matches(&gt, pred, w, h, cfg.max_dist, &cfg.thresholds))
 }
 
 /// The size of a maximum one-to-one matching between the set pixels of two binary maps (row-major,
@@ -443,6 +455,15 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_huge_claimed_image_size_is_an_error_not_an_allocation_failure() {
+        // Found by fuzz/fuzz_targets/metrics.rs.
+        let gt = [[0.0, 0.0, 5.0, 5.0]];
+        let s = crate::metrics::Sample { filename: "big", width: 1e12, height: 1e12, gt: &gt, ..Default::default() };
+        let e = crate::metrics::evaluate(&[s], &crate::metrics::EvalConfig::default()).unwrap_err();
+        assert!(e.to_string().contains("big: image size"), "{e}");
     }
 
     #[test]

@@ -510,7 +510,7 @@ impl Evaluator {
             Vec::new()
         };
         let lap_tp = if cfg.metrics.lap { lap::image_tp(&pred_f, &gt_f, &cfg.lap) } else { Vec::new() };
-        let heat = cfg.metrics.fh.then(|| heatmap::image_counts(&c, &cfg.heatmap));
+        let heat = cfg.metrics.fh.then(|| heatmap::image_counts(&c, &cfg.heatmap)).transpose()?;
         Ok(ImageResult {
             filename: c.filename,
             n_gt: c.gt.len(),
