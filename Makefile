@@ -59,23 +59,11 @@ bench:
 	$(PYTHON) benches/bench_decode.py
 	$(PYTHON) benches/bench_metrics.py
 
-# Retrain and re-export the shipped default model (MODEL_CARD.md), in eight stages: about 9.5 hours
-# on 2 CPU cores. Stages 5 and 8 start from stages 4 and 7 as exported (stage 5: its batch norms
-# folded and frozen), as the shipped model did. The MALLOC_ settings keep glibc from returning and re-faulting the large
-# buffers of every step (measured here: 2.7 s per step instead of 3.3-3.6).
+# Remake the shipped default model (MODEL_CARD.md) from ../shared: teacher labels, one training
+# stage and the export, all in python/tplsd/train/recipes/default.toml; run it again to resume. About
+# 100 minutes on 2 CPU cores (20 of them labelling). It writes runs/default/model.onnx; copy it to
+# python/tplsd/models/default.onnx to ship it. The MALLOC_ settings keep glibc from returning and
+# re-faulting the large buffers of every step.
 MALLOC := MALLOC_TRIM_THRESHOLD_=68719476736 MALLOC_TOP_PAD_=1073741824
 default-model:
-	$(MALLOC) tplsd train --config default --out runs/default --resume auto
-	$(MALLOC) tplsd train --config default-finetune --out runs/default-finetune --resume auto
-	$(MALLOC) tplsd train --config default-zoom --out runs/default-zoom --resume auto
-	$(MALLOC) tplsd train --config default-zoom2 --out runs/default-zoom2 --resume auto
-	tplsd export runs/default-zoom2/last.pt runs/default-zoom2/last.onnx --input-size 320 \
-		--family tplsd-default --calibrate
-	$(MALLOC) tplsd train --config default-whole --out runs/default-whole --resume auto
-	$(MALLOC) tplsd train --config default-whole2 --out runs/default-whole2 --resume auto
-	$(MALLOC) tplsd train --config default-whole3 --out runs/default-whole3 --resume auto
-	tplsd export runs/default-whole3/last.pt runs/default-whole3/last.onnx --input-size 320 \
-		--family tplsd-default
-	$(MALLOC) tplsd train --config default-whole4 --out runs/default-whole4 --resume auto
-	tplsd export runs/default-whole4/last.pt python/tplsd/models/default.onnx --input-size 320 \
-		--family tplsd-default --calibrate --snap 3 --extend 0.5 --trim 0.5 --merge 1.5 --merge-weight 0.2
+	$(MALLOC) tplsd train --recipe default --shared $(SHARED) --out runs/default

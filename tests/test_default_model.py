@@ -1,5 +1,6 @@
 """The packaged default model: present, small, used when no model is given, and at its measured
-level on the example scene and on real Wireframe images."""
+level on the example scene and on real Wireframe images, ahead of OpenCV's LSD (run beside it) and
+of the previous default model."""
 
 import json
 from pathlib import Path
@@ -11,6 +12,9 @@ import tplsd.metrics as M
 from tplsd.cli import main
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+DECODING = (0.0, 0.0, 0.0, 0.0, 0.0, 0.2)  # snap, extend, trim, dedupe, merge, merge_weight: no refinement
+# The previous default model (synthetic scenes only) on the 49 images, from its model card.
+PREVIOUS = {"sAP10": 15.9, "LAP": 25.5, "FH": 0.681}
 
 
 def test_default_model_is_packaged_and_small():
@@ -18,9 +22,10 @@ def test_default_model_is_packaged_and_small():
     assert p is not None and p.stat().st_size < 10_000_000
     det = tplsd.Detector(p)
     assert det.spec["family"] == "tplsd-default" and det.input_size == (320, 320)
+    assert det.spec["resize"] == "area" and det.spec["color"] == "rgb"  # the `mobile` preprocessing
     d = det.spec["decode"]
     settings = (d["snap"], d["extend"], d["trim"], d["dedupe"], d["merge"], d["merge_weight"])
-    assert settings == (3.0, 0.5, 0.5, 0.0, 1.5, 0.2)  # MODEL_CARD.md, "Decoding"
+    assert settings == DECODING  # MODEL_CARD.md, "Decoding"
     assert sorted(q.name for q in p.parent.iterdir()) == ["default.onnx"]  # self-contained, nothing stale beside it
 
 
@@ -34,7 +39,7 @@ def test_detect_without_a_model_uses_the_default():
     full = tplsd.detect(EXAMPLES / "room.png", threshold=0.01)
     rep = M.evaluate([{"filename": "room.png", "lines": full.lines, "scores": full.scores}], example_gt(),
                      metrics=("sap",))
-    assert rep["sAP10"] > 39, rep["sAP10"]  # 42.5 when the model was made
+    assert rep["sAP10"] > 37, rep["sAP10"]  # 39.7 when the model was made
 
 
 def test_cli_detect_without_model(tmp_path, capsys):
@@ -45,11 +50,11 @@ def test_cli_detect_without_model(tmp_path, capsys):
         assert im.size == (480, 360)
 
 
-def test_default_model_beats_lsd_on_real_images(shared):
-    """The 49 real Wireframe images (never seen in training; the model saw synthetic scenes only),
-    run and evaluated as benches/compare_models.py does: the default model must beat OpenCV's LSD
-    on sAP10, LAP and FH (issue 5's bar; MODEL_CARD.md reports 15.9 / 25.5 / 0.681 against LSD's
-    11.3 / 25.1 / 0.672), and stay near its own measured level."""
+def test_default_model_beats_lsd_and_the_previous_default_on_real_images(shared):
+    """The 49 real Wireframe images (never seen in training), run and evaluated as
+    benches/compare_models.py does: the default model must beat OpenCV's LSD on sAP10, LAP and FH
+    (run beside it) and the previous default model (its measured numbers), and stay near its own
+    measured level (MODEL_CARD.md)."""
     import importlib.util
 
     import numpy as np
@@ -71,7 +76,9 @@ def test_default_model_beats_lsd_on_real_images(shared):
         r = M.evaluate(preds, gt, fh_thresholds=cm.FH_THRESHOLDS)
         rep[name] = {k: r[k] for k in ("sAP10", "LAP", "FH")}
     assert all(rep["ours"][k] > rep["lsd"][k] for k in ("sAP10", "LAP", "FH")), rep
-    assert rep["ours"]["sAP10"] > 15.0 and rep["ours"]["LAP"] > 25.0 and rep["ours"]["FH"] > 0.675, rep
+    assert all(rep["ours"][k] > PREVIOUS[k] for k in ("sAP10", "LAP", "FH")), rep
+    band = {"sAP10": 21.0, "LAP": 28.0, "FH": 0.70}  # measured: 22.4 / 29.3 / 0.711 (MODEL_CARD.md)
+    assert all(rep["ours"][k] > band[k] for k in ("sAP10", "LAP", "FH")), rep
 
 
 def test_cli_detect_refuses_inputs_whose_outputs_would_collide(tmp_path, capsys):

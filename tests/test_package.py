@@ -26,5 +26,6 @@ def test_cli_help_lists_the_commands(capsys):
 def test_package_data_is_installed():
     """The bundled configs and the default model sit inside the installed package."""
     root = __import__("pathlib").Path(tplsd.__file__).parent
-    assert {p.stem for p in (root / "train" / "configs").glob("*.toml")} >= {"default", "lite", "res34", "hg", "tiny"}
+    assert {p.stem for p in (root / "train" / "configs").glob("*.toml")} == {"lite", "res34", "hg", "tiny"}
+    assert (root / "train" / "recipes" / "default.toml").is_file()
     assert (root / "models" / "default.onnx").is_file()

@@ -122,20 +122,18 @@ def test_synth_dataset_is_deterministic_and_new_each_epoch():
     np.testing.assert_array_equal(fixed[0]["image"], first)
 
 
-def test_the_default_model_stages_keep_the_ground_truth_they_trained_on():
-    """Stages 1-4 of the default model trained on the generator's first ground truth; their configs
-    keep it, so `make default-model` reproduces them. Stages 5 to 8 and every other config use the
-    Wireframe convention (lines whole through T-junctions)."""
+def test_synthetic_ground_truth_convention_follows_the_setting():
+    """data.synth_split_t_junctions picks the generator's first ground truth (segments split at
+    T-junctions); by default lines stay whole through them, as Wireframe's labels do."""
     from tplsd.synth import render
     from tplsd.train.trainer import _dataset
 
-    first = ("default", "default-finetune", "default-zoom", "default-zoom2")
-    for name in first + ("default-whole", "default-whole2", "default-whole3", "default-whole4", "tiny"):
-        cfg = load_config(name, ["data.synth_length=2", "data.val_length=2", "model.input_size=64", "data.render_size=64"])
-        split = name in first
+    for split in (False, True):
+        cfg = load_config("tiny", ["data.synth_length=2", "data.val_length=2", "model.input_size=64",
+                                   f"data.synth_split_t_junctions={str(split).lower()}"])
         for which in ("train", "val"):
             ds = _dataset(cfg, which, 7, 2)
-            assert ds.split_t_junctions is split, (name, which)
+            assert ds.split_t_junctions is split, which
             _, lines, _ = ds.raw(0)
             np.testing.assert_array_equal(lines, render(ds.scene_seed(0), 64, split_t_junctions=split).lines)
 
@@ -176,12 +174,12 @@ def test_train_help_names_every_bundled_config(capsys, monkeypatch):
 
 
 def test_bundled_configs_load_and_build():
-    names = ("lite", "res34", "hg", "tiny", "default", "default-finetune", "default-zoom", "default-zoom2")
+    names = ("lite", "res34", "hg", "tiny")
     assert set(names) <= set(list_configs())
     from tplsd.train.trainer import build_model
     for name in names:
         cfg = load_config(name)
-        assert cfg["model"]["name"] in ("lite", "res34", "hg", "tiny")
+        assert cfg["model"]["name"] == name
         m = build_model(load_config(name, ["model.input_size=64"]))
         assert m.cfg.input_size == 64
     cfg = load_config("hg")
@@ -196,7 +194,7 @@ def test_bundled_configs_load_and_build():
         load_config("nope")
     assert set(DEFAULTS) == {"model", "data", "augment", "optim", "loss", "run", "targets", "decode"}
     assert DEFAULTS["targets"] == {"sigma": 1.0, "window": 5, "along_radius": 0.0, "along_weight": 1.0}
-    assert load_config("default", ["targets.along_radius=1.0"])["targets"]["along_radius"] == 1.0
+    assert load_config("tiny", ["targets.along_radius=1.0"])["targets"]["along_radius"] == 1.0
 
 
 SMALL = ["model.input_size=48", "data.synth_length=8", "data.val_length=4", "optim.batch_size=4", "run.workers=0",
@@ -204,7 +202,7 @@ SMALL = ["model.input_size=48", "data.synth_length=8", "data.val_length=4", "opt
 
 
 def small(epochs, *extra):
-    return load_config("default", SMALL + [f"optim.epochs={epochs}", *extra])
+    return load_config("tiny", SMALL + [f"optim.epochs={epochs}", *extra])
 
 
 def test_training_resumes_exactly(tmp_path):
@@ -323,12 +321,12 @@ def test_init_from_an_exported_onnx_file(tmp_path):
 
 
 def test_the_packaged_model_loads_for_fine_tuning():
-    """The default model's ONNX file rebuilds the tiny network exactly (its maps as the detector's)."""
+    """The default model's ONNX file rebuilds the mobile network exactly (its maps as the detector's)."""
     from tplsd.train.export import load_onnx_weights
     from tplsd.train.models import create_model
 
     det = tplsd.Detector(tplsd.default_model_path())
-    model = create_model("tiny", input_size=320)
+    model = create_model("mobile", input_size=320)
     load_onnx_weights(model, tplsd.default_model_path())
     img = (np.random.default_rng(1).random((240, 300, 3)) * 255).astype(np.uint8)
     with torch.no_grad():
@@ -339,7 +337,7 @@ def test_the_packaged_model_loads_for_fine_tuning():
 
 def test_cli_train_and_export(tmp_path, capsys):
     out = tmp_path / "run"
-    args = ["train", "--config", "default", "--out", str(out), "--val", "synth"]
+    args = ["train", "--config", "tiny", "--out", str(out), "--val", "synth"]
     for s in SMALL + ["optim.epochs=1"]:
         args += ["--set", s]
     assert main(args) == 0
@@ -373,7 +371,7 @@ def test_cli_train_and_export(tmp_path, capsys):
     # errors name the problem
     assert main(["train", "--config", "nope"]) == 2
     assert "neither a file nor a bundled config" in capsys.readouterr().err
-    assert main(["train", "--config", "default", "--resume", str(tmp_path / "missing.pt")]) == 2
+    assert main(["train", "--config", "tiny", "--resume", str(tmp_path / "missing.pt")]) == 2
     assert main(["export", str(tmp_path / "m.onnx"), str(tmp_path / "x.onnx")]) == 2
     assert "not a" in capsys.readouterr().err
 
@@ -400,7 +398,7 @@ def test_dynamic_export_runs_any_batch_and_size(tmp_path):
 def test_two_gloo_processes_train_on_cpu(tmp_path):
     """torchrun with two CPU processes (DistributedDataParallel, gloo): both train, rank 0 writes."""
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "tplsd",
-           "train", "--config", "default", "--out", str(tmp_path), "--val", ""]
+           "train", "--config", "tiny", "--out", str(tmp_path), "--val", ""]
     for s in SMALL + ["optim.epochs=1", "run.threads=1"]:
         cmd += ["--set", s]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
