@@ -61,7 +61,7 @@ bench:
 
 # Remake the shipped default model (MODEL_CARD.md) from ../shared: teacher labels, one training
 # stage and the export, all in python/tplsd/train/recipes/default.toml; run it again to resume. About
-# 100 minutes on 2 CPU cores (20 of them labelling). It writes runs/default/model.onnx; copy it to
+# 85 minutes on 2 CPU cores (20 of them labelling). It writes runs/default/model.onnx; copy it to
 # python/tplsd/models/default.onnx to ship it. The MALLOC_ settings keep glibc from returning and
 # re-faulting the large buffers of every step.
 MALLOC := MALLOC_TRIM_THRESHOLD_=68719476736 MALLOC_TOP_PAD_=1073741824
