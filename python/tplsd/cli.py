@@ -223,11 +223,19 @@ LCNN_FH_THRESHOLDS = [0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.97, 0.99, 0.995, 0.999, 0
 
 
 def _fh_thresholds(text: Optional[str]):
-    """None (default sweep), 'lcnn', 'log:LO:HI:N' or a comma-separated list."""
+    """None (default sweep), 'lcnn', 'lin:LO:HI:N', 'log:LO:HI:N' or a comma-separated list."""
     if text is None:
         return None
     if text == "lcnn":
         return LCNN_FH_THRESHOLDS
+    if text.startswith("lin:"):
+        try:
+            lo, hi, n = text[4:].split(":")
+            import numpy as np
+
+            return [round(float(v), 10) for v in np.linspace(float(lo), float(hi), int(n))]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"--fh-thresholds {text!r}: expected lin:LO:HI:N") from None
     if text.startswith("log:"):
         try:
             lo, hi, n = text[4:].split(":")
@@ -468,8 +476,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--sap-thresholds", default=[5.0, 10.0, 15.0], type=_number_list,
                    help="sAP distance thresholds, comma-separated (default 5,10,15)")
     e.add_argument("--fh-thresholds", type=_fh_thresholds, default=None,
-                   help="FH score thresholds: comma list, 'lcnn' (L-CNN's 12), or log:LO:HI:N "
-                        "(default 0.05,0.10,...,0.95)")
+                   help="FH score thresholds: comma list, 'lcnn' (L-CNN's 12), lin:LO:HI:N or log:LO:HI:N "
+                        "(default 0.05,0.10,...,0.95; MODEL_CARD.md uses lin:0.01:0.99:99)")
     e.add_argument("--fh-per-image", action="store_true",
                    help="average FH precision/recall per image (original Wireframe code) instead of summing pixels")
     e.add_argument("--json", metavar="REPORT.json", help="write the full report")

@@ -8,8 +8,10 @@
    split that picks the best checkpoint and the decoding threshold), the rest is
    ``OUT/labels-train.json``.
 2. ``[[stage]]``: each stage is a ``tplsd train`` config (the tables of :data:`trainer.DEFAULTS`)
-   trained into ``OUT/<name>``, resumed from ``OUT/<name>/last.pt`` when it exists. A stage with
-   ``init = "previous"`` starts from the previous stage's last weights.
+   trained into ``OUT/<name>``, resumed from ``OUT/<name>/last.pt`` when it exists; a stage whose
+   checkpoint has reached its ``optim.epochs`` is done (raise them to train it on; a resume may
+   change ``optim.epochs`` and ``optim.milestones``). A stage with ``init = "previous"`` starts
+   from the previous stage's last weights.
 3. ``[export]``: the last stage's ``last.pt`` exported to ``OUT/model.onnx`` (or ``--export
    PATH``) with the decoding settings of ``[export.decode]`` and, with ``calibrate = true``, the
    threshold at the best sF10 on the validation split.
@@ -146,9 +148,9 @@ def run(name_or_path: str, shared: str, out: Optional[str] = None, export: Optio
             section, _, key = item.partition("=")[0].partition(".")
             _merge(cfg, {section: {key: extra[section][key]}}, f"--set {item}")
         stage_dir = out_dir / st["name"]
-        if (stage_dir / "done").exists():
-            continue
         last = stage_dir / "last.pt"
+        if last.exists() and _finished(last, cfg):  # raise the stage's optim.epochs to train it on
+            continue
         print(f"recipe stage {k + 1}/{len(recipe['stage'])}: {st['name']}", file=sys.stderr)
         train(cfg, stage_dir, last if last.exists() else None, progress=progress)
         if not _finished(last, cfg):
