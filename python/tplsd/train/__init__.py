@@ -25,3 +25,25 @@ def list_configs() -> List[str]:
 def list_recipes() -> List[str]:
     """The names of the bundled recipes (``tplsd train --recipe NAME``), free of torch too."""
     return sorted(p.stem for p in (Path(__file__).parent / "recipes").glob("*.toml"))
+
+
+def read_toml(name_or_path: str, folder: Path, kind: str) -> "tuple[Path, dict]":
+    """``(path, table)`` of a TOML file, or of the bundled ``folder/NAME.toml``; ``kind`` ("config",
+    "recipe") names it in the errors (``FileNotFoundError``, ``ValueError`` for bad TOML)."""
+    import sys
+
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
+
+    path = Path(name_or_path)
+    if not path.exists() and (folder / f"{name_or_path}.toml").exists():
+        path = folder / f"{name_or_path}.toml"
+    if not path.exists():
+        names = ", ".join(sorted(p.stem for p in folder.glob("*.toml")))
+        raise FileNotFoundError(f"{kind} {name_or_path!r} is neither a file nor a bundled {kind} ({names})")
+    try:
+        return path, tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{path}: invalid TOML: {e}") from None

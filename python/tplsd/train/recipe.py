@@ -30,28 +30,14 @@ import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
-from . import list_recipes
+from . import read_toml
 
 RECIPE_DIR = Path(__file__).parent / "recipes"
 
 
 def load_recipe(name_or_path: str, **places: str) -> Dict[str, Any]:
     """A recipe (bundled name or TOML path) with its ``{place}`` strings filled from ``places``."""
-    path = Path(name_or_path)
-    if not path.exists() and (RECIPE_DIR / f"{name_or_path}.toml").exists():
-        path = RECIPE_DIR / f"{name_or_path}.toml"
-    if not path.exists():
-        raise FileNotFoundError(f"recipe {name_or_path!r} is neither a file nor a bundled recipe "
-                                f"({', '.join(list_recipes())})")
-    try:
-        recipe = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: invalid TOML: {e}") from None
+    path, recipe = read_toml(name_or_path, RECIPE_DIR, "recipe")
     unknown = sorted(set(recipe) - {"label", "stage", "export"})
     if unknown or not recipe.get("stage"):
         raise ValueError(f"{path}: a recipe has [label], [[stage]] (at least one) and [export]"

@@ -41,7 +41,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from . import CONFIG_DIR, list_configs
+from . import CONFIG_DIR, read_toml
 
 #: Every setting and its default; a config file overrides some of them.
 DEFAULTS: Dict[str, Dict[str, Any]] = {
@@ -88,16 +88,7 @@ def load_config(config: Optional[str] = None, overrides: Sequence[str] = ()) -> 
     as ``lite``), then from ``overrides`` ``["optim.epochs=2", ...]`` (values parsed as TOML)."""
     cfg = copy.deepcopy(DEFAULTS)
     if config:
-        path = Path(config)
-        if not path.exists() and (CONFIG_DIR / f"{config}.toml").exists():
-            path = CONFIG_DIR / f"{config}.toml"
-        if not path.exists():
-            raise FileNotFoundError(f"config {config!r} is neither a file nor a bundled config "
-                                    f"({', '.join(list_configs())})")
-        try:
-            data = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as e:
-            raise ValueError(f"{path}: invalid TOML: {e}") from None
+        path, data = read_toml(config, CONFIG_DIR, "config")
         _merge(cfg, data, str(path))
     for item in overrides:
         key, sep, value = item.partition("=")
