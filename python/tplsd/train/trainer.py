@@ -41,7 +41,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from . import CONFIG_DIR, read_toml
+from . import CONFIG_DIR, list_configs, read_toml  # noqa: F401  (list_configs: part of this module's API)
 
 #: Every setting and its default; a config file overrides some of them.
 DEFAULTS: Dict[str, Dict[str, Any]] = {
