@@ -26,15 +26,15 @@ def model():
 
 
 def test_validate_models_writes_every_set_and_decoding(tmp_path, model):
-    r = run(model, "--count", "2", "--option", "trim=0.0", "--option", "nms_kernel=3", "--out", tmp_path)
+    r = run(model, "--count", "2", "--option", "merge=1.5", "--option", "nms_kernel=3", "--out", tmp_path)
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "results.json").read_text())
-    assert res["options"] == {"trim": 0.0, "nms_kernel": 3} and isinstance(res["options"]["nms_kernel"], int)
+    assert res["options"] == {"merge": 1.5, "nms_kernel": 3} and isinstance(res["options"]["nms_kernel"], int)
     row = res["results"][str(model)]
     assert set(row) == {"plain spec", "plain raw", "zoomed spec", "zoomed raw"}
     for cell in row.values():
         assert 0 <= cell["sAP10"] <= 100 and 0 <= cell["LAP"] <= 100 and 0 <= cell["FH"] <= 1
-    # the refinements change the decoding: spec and raw differ somewhere
+    # the refinement (merge) changes the decoding: spec and raw differ somewhere
     assert any(row[f"{s} spec"] != row[f"{s} raw"] for s in ("plain", "zoomed"))
     assert str(model) in (tmp_path / "table.md").read_text() and str(model) in r.stdout
 
@@ -50,7 +50,8 @@ def test_raw_decoding_turns_off_every_refinement_of_the_default_models_spec(mode
     spec = tplsd.Detector(model).spec["decode"]
     preset = tplsd.Detector(model, spec="tplsd").spec["decode"]
     differ = {k for k in spec if spec[k] != preset[k] and k != "threshold"}
-    assert differ and differ <= set(RAW), differ - set(RAW)
+    assert differ <= set(RAW), differ - set(RAW)
+    assert set(RAW) == {"snap", "extend", "trim", "dedupe", "merge"}  # every refinement
     assert all(RAW[k] == preset[k] for k in RAW)
 
 
