@@ -538,6 +538,7 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
         return Err(Error::InvalidValue(format!("{name} = {v} needs a line map; these maps have none")));
     }
     let channels = [0, 1, 2, 3].map(|c| maps.disp.index_axis(Axis(0), c));
+    let reach_limit = 2.0 * ((w * w + h * h) as f32).sqrt();
     let mut kept: Vec<Segment> = Vec::with_capacity(keys.len()); // in map pixels, best first
     for &key in &keys {
         let (row, col) = (key_index(key) / w, key_index(key) % w);
@@ -551,7 +552,11 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
         }
         let (x, y) = (col as f32, row as f32);
         let mut m = Segment::new(x + d[0], y + d[1], x + d[2], y + d[3], key_score(key)); // map pixels
-        if let Some(line) = &maps.line {
+        // The refinements sample along the segment, so their time grows with its length: one
+        // longer than twice the map's diagonal cannot follow the map's ridge and is left as it is
+        // (a displacement of 1e7 took seconds in snap, found by fuzzing).
+        let refinable = m.length() <= reach_limit;
+        if let Some(line) = maps.line.as_ref().filter(|_| refinable) {
             if cfg.snap > 0.0 {
                 m = snap(m, line, cfg.logits, cfg.snap);
             }
@@ -973,6 +978,23 @@ mod tests {
             assert_eq!(keys, want, "n = {n}");
             assert!(keys.iter().all(|&k| [0.0f32, 0.25, 0.5, 1.0, 1e-30, 7.5, f32::INFINITY].contains(&key_score(k))));
         }
+    }
+
+    #[test]
+    fn a_segment_far_longer_than_the_map_is_not_refined() {
+        // Found by fuzzing: snap sampled the whole length of a 2e7-pixel segment (seconds; 1e30
+        // never ended). Such a segment is left as decoded.
+        let mut root = Array2::<f32>::zeros((8, 8));
+        root[[4, 4]] = 0.9;
+        let line = Array2::<f32>::from_elem((8, 8), 0.9);
+        let mut disp = Array3::<f32>::zeros((4, 8, 8));
+        disp[[0, 4, 4]] = -1e30;
+        disp[[2, 4, 4]] = 1e30;
+        let m = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
+        let cfg =
+            DecodeConfig { threshold: 0.5, snap: 3.0, extend: 0.5, trim: 0.5, clip: false, ..DecodeConfig::tplsd() };
+        let got = decode(&m, &cfg).unwrap(); // without the limit, this call does not return
+        assert_eq!(got[0].start.x, 4.0 - 1e30);
     }
 
     #[test]
