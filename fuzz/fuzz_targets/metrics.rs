@@ -12,7 +12,10 @@ fuzz_target!(|data: &[u8]| {
     let names: Vec<String> = (0..images).map(|i| format!("img{}", i + b.u8() as usize % 2)).collect();
     let mut owned = Vec::new();
     for _ in 0..images {
-        let (w, h) = (b.value() as f64 * 16.0, b.value() as f64 * 16.0);
+        // FH's cost grows with the image area (a legitimate 10^8-pixel image takes seconds): sizes
+        // past 4096 are tested once each (a huge one is refused), not fuzzed at length.
+        let size = |v: f32| if v.abs() * 16.0 > 4096.0 && v.is_finite() { (v as f64).signum() * 1e12 } else { v as f64 * 16.0 };
+        let (w, h) = (size(b.value()), size(b.value()));
         let line = |b: &mut Bytes| [0; 4].map(|_| b.value() as f64 * 8.0);
         let gt: Vec<[f64; 4]> = (0..b.u8() % 6).map(|_| line(&mut b)).collect();
         let pred: Vec<[f64; 4]> = (0..b.u8() % 8).map(|_| line(&mut b)).collect();

@@ -558,7 +558,9 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
         let refinable = m.length() <= reach_limit;
         if let Some(line) = maps.line.as_ref().filter(|_| refinable) {
             if cfg.snap > 0.0 {
-                m = snap(m, line, cfg.logits, cfg.snap);
+                // The reach is sampled across the segment: beyond the map's size it finds nothing
+                // more (and a reach of 1e30 never returned; found by fuzzing).
+                m = snap(m, line, cfg.logits, cfg.snap.min(reach_limit));
             }
             if cfg.extend > 0.0 {
                 m = extend(m, line, cfg.logits, cfg.extend);
@@ -995,6 +997,14 @@ mod tests {
             DecodeConfig { threshold: 0.5, snap: 3.0, extend: 0.5, trim: 0.5, clip: false, ..DecodeConfig::tplsd() };
         let got = decode(&m, &cfg).unwrap(); // without the limit, this call does not return
         assert_eq!(got[0].start.x, 4.0 - 1e30);
+        // A snap reach far beyond the map is the map's size (1e30 never returned either).
+        let mut disp = Array3::<f32>::zeros((4, 8, 8));
+        disp[[0, 4, 4]] = -3.0;
+        disp[[2, 4, 4]] = 3.0;
+        let m = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
+        let huge = DecodeConfig { threshold: 0.5, snap: 1e30, ..DecodeConfig::tplsd() };
+        let within = DecodeConfig { snap: 2.0 * 128f32.sqrt(), ..huge.clone() };
+        assert_eq!(decode(&m, &huge).unwrap(), decode(&m, &within).unwrap());
     }
 
     #[test]
