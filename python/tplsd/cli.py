@@ -186,11 +186,9 @@ def _cmd_label(args: argparse.Namespace) -> int:
         print("error: no images found in " + " ".join(args.images), file=sys.stderr)
         return 2
     out = Path(args.out)
-    if not out.parent.is_dir():
-        print(f"error: --out {out}: the folder {out.parent} does not exist", file=sys.stderr)
-        return 2
-    if out.is_dir():
-        print(f"error: --out {out} is a folder; give a JSON file name", file=sys.stderr)
+    problem = _output_file_error(args.out, "--out")
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
         return 2
     root = Path(args.root) if args.root else Path(os.path.commonpath([p.resolve().parent for p in images]))
     try:
