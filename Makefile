@@ -38,7 +38,8 @@ test-python:
 	$(PYTHON) -m pytest --doctest-modules --pyargs tplsd -q
 
 # Fuzzing (nightly toolchain, cargo-fuzz): a short smoke of each target over its committed corpus,
-# about 20 s each. `make fuzz FUZZ_SECONDS=600` fuzzes for longer.
+# about 20 s each. `make fuzz FUZZ_SECONDS=600` fuzzes for longer. An input that takes over 10 s
+# is a finding like a crash (libFuzzer's own limit is 20 minutes); its bytes are printed (Base64).
 FUZZ_TARGETS := decode image spec metrics
 FUZZ_SECONDS ?= 20
 fuzz-smoke:
@@ -46,7 +47,8 @@ fuzz-smoke:
 	cargo +nightly fuzz build -O
 	for t in $(FUZZ_TARGETS); do \
 		cargo +nightly fuzz run -O $$t fuzz/corpus/$$t -- -max_total_time=$(FUZZ_SECONDS) -max_len=4096 \
-			-rss_limit_mb=2048 -print_final_stats=1 2>&1 | grep -E "stat::number_of_executed_units|ERROR|panicked|Done" ; \
+			-rss_limit_mb=2048 -timeout=10 -print_final_stats=1 2>&1 \
+			| grep -E "stat::number_of_executed_units|ERROR|panicked|Done|Base64|Test unit written" ; \
 		test $${PIPESTATUS[0]} -eq 0 || exit 1; \
 	done
 fuzz: FUZZ_SECONDS = 600

@@ -96,17 +96,66 @@ const NONE: u32 = u32::MAX;
 
 /// Marks the pixels of each segment, MATLAB-style: `ceil(length)` evenly spaced points from start
 /// to end (one point: the end), each at pixel `(floor(x), floor(y))` clamped into the image.
-/// Calls `mark(pixel_index, segment_index)`.
+/// Calls `mark(pixel_index, segment_index)`, once per point for a segment shorter than about twice
+/// the image's perimeter; a longer one (reaching far outside the image) marks the same pixels with
+/// some of them marked once for many points.
 pub fn rasterize(lines: &[[f64; 4]], w: usize, h: usize, mut mark: impl FnMut(usize, usize)) {
+    // Found by fuzz/fuzz_targets/metrics.rs: a segment 1e35 pixels long took forever point by point.
+    let limit = 2 * (w + h) + 16;
     for (k, l) in lines.iter().enumerate() {
-        // ceil(length) points, as MATLAB's linspace; a zero-length segment is its one point.
-        let n = (((l[2] - l[0]).powi(2) + (l[3] - l[1]).powi(2)).sqrt().ceil() as usize).max(1);
-        for j in 0..n {
-            let t = if n == 1 { 1.0 } else { j as f64 / (n - 1) as f64 };
-            let (x, y) = (l[0] + (l[2] - l[0]) * t, l[1] + (l[3] - l[1]) * t);
-            let xi = (x.floor().max(0.0) as usize).min(w - 1);
-            let yi = (y.floor().max(0.0) as usize).min(h - 1);
-            mark(yi * w + xi, k);
+        rasterize_one(l, w, h, limit, &mut |p| mark(p, k));
+    }
+}
+
+/// One segment; points are visited one by one where a stretch of them is at most `limit` long.
+fn rasterize_one(l: &[f64; 4], w: usize, h: usize, limit: usize, mark: &mut impl FnMut(usize)) {
+    let (dx, dy) = (l[2] - l[0], l[3] - l[1]);
+    // ceil(length) points, as MATLAB's linspace; a zero-length segment is its one point.
+    let n = ((dx.powi(2) + dy.powi(2)).sqrt().ceil() as usize).max(1);
+    let m = n.saturating_sub(1).max(1) as f64;
+    let pixel = |j: usize| {
+        let t = if n == 1 { 1.0 } else { j as f64 / m };
+        let (x, y) = (l[0] + dx * t, l[1] + dy * t);
+        ((x.floor().max(0.0) as usize).min(w - 1), (y.floor().max(0.0) as usize).min(h - 1))
+    };
+    if n <= limit {
+        (0..n).for_each(|j| mark(pixel(j).1 * w + pixel(j).0));
+        return;
+    }
+    // Split the points where the line crosses the image's borders: within a stretch each axis is
+    // either clamped or inside the image throughout. Consecutive points are at most a pixel and a
+    // bit apart, so a stretch inside on both axes, or inside on one with steps of over a pixel on
+    // it, has fewer than `limit` points; a longer stretch is clamped on one axis (or both) and
+    // moves by under a pixel a point on the other: it marks every pixel between its ends.
+    let mut cuts = vec![0.0, 1.0];
+    for (a, d, border) in [(l[0], dx, 0.0), (l[0], dx, w as f64), (l[1], dy, 0.0), (l[1], dy, h as f64)] {
+        let t = (border - a) / d;
+        if t > 0.0 && t < 1.0 {
+            cuts.push(t);
+        }
+    }
+    cuts.sort_by(f64::total_cmp);
+    for c in cuts.windows(2) {
+        // One point of slack each side against rounding: every point visited is a real one.
+        let first = ((c[0] * m).floor() as usize).saturating_sub(1);
+        let last = ((c[1] * m).ceil() as usize).saturating_add(1).min(n - 1);
+        if last - first <= limit {
+            (first..=last).for_each(|j| mark(pixel(j).1 * w + pixel(j).0));
+            continue;
+        }
+        for j in (first..first + 3).chain(last - 2..=last) {
+            let (x, y) = pixel(j);
+            mark(y * w + x);
+        }
+        let ((x0, y0), (x1, y1)) = (pixel(first + 3), pixel(last - 3));
+        if y0 == y1 {
+            (x0.min(x1)..=x0.max(x1)).for_each(|x| mark(y0 * w + x));
+        } else if x0 == x1 {
+            (y0.min(y1)..=y0.max(y1)).for_each(|y| mark(y * w + x0));
+        } else {
+            // Not reachable by the argument above; the ends are still real points.
+            mark(y0 * w + x0);
+            mark(y1 * w + x1);
         }
     }
 }
@@ -475,5 +524,47 @@ mod tests {
         px.clear();
         rasterize(&[[-5.0, 20.0, -5.0, 20.5]], 10, 10, |p, _| px.push(p));
         assert_eq!(px, vec![90]); // one point, clamped into the corner
+    }
+
+    #[test]
+    fn a_segment_reaching_far_outside_marks_what_point_by_point_marks() {
+        let mut rng = 7u64;
+        let mut next = || {
+            rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (rng >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (w, h) = (13, 9);
+        let mut long_paths = 0;
+        for i in 0..3000 {
+            // Ends up to 10^4 pixels out (brute force stays cheap), some inside, some axis-aligned.
+            let reach = [20.0, 300.0, 1e4][i % 3];
+            let mut l = [0.0; 4].map(|_| (next() - 0.5) * 2.0 * reach);
+            if i % 5 == 0 {
+                l[0] = next() * w as f64;
+                l[1] = next() * h as f64;
+            }
+            if i % 7 == 0 {
+                l[2] = l[0] + (next() - 0.5) * 0.5;
+            }
+            let limit = 2 * (w + h) + 16;
+            let (mut fast, mut brute) = (vec![false; w * h], vec![false; w * h]);
+            rasterize_one(&l, w, h, limit, &mut |p| fast[p] = true);
+            rasterize_one(&l, w, h, usize::MAX, &mut |p| brute[p] = true);
+            assert_eq!(fast, brute, "{l:?}");
+            long_paths += usize::from(((l[2] - l[0]).hypot(l[3] - l[1])).ceil() as usize > limit);
+        }
+        assert!(long_paths > 1500, "{long_paths}");
+    }
+
+    #[test]
+    fn a_segment_1e35_pixels_long_is_rasterised_at_once() {
+        // Found by fuzz/fuzz_targets/metrics.rs (it never returned).
+        let mut px = std::collections::BTreeSet::new();
+        rasterize(&[[15.0, -3.2e35, 0.0, 0.0], [1.5, -1e30, 1.6, 1e30]], 3, 3, |p, _| {
+            px.insert(p);
+        });
+        // The first one runs down the clamped top row from x = 15 towards 0: x clamps to column 2
+        // (pixel 2) and then moves under a pixel a point, through columns 2, 1, 0.
+        assert_eq!(px.into_iter().collect::<Vec<_>>(), vec![0, 1, 2, 4, 7]);
     }
 }
