@@ -136,7 +136,7 @@ def test_bad_inputs_raise_clear_errors():
         tplsd.decode(root, disp, nms_kernel=4)
     with pytest.raises(tplsd.InvalidValueError, match="preset"):
         tplsd.decode(root, disp, spec="hough")
-    with pytest.raises(tplsd.InvalidValueError, match="unknown decoder option"):
+    with pytest.raises(tplsd.InvalidValueError, match="decoder option 'nms': unknown field `nms`, expected one of `alpha`"):
         tplsd.decode_batch(root[None], disp[None], nms=3)
     with pytest.raises(tplsd.ShapeError, match="batch sizes"):
         tplsd.decode_batch(np.zeros((2, 8, 8), np.float32), disp[None])
@@ -443,13 +443,30 @@ def test_merge_refuses_bad_values(name, bad, message):
         tplsd.decode(root, disp, **{name: bad})
 
 
-@pytest.mark.parametrize("name, value, kind", [("nms_kernel", 3.0, "a non-negative integer"),
-                                               ("top_k", -5, "a non-negative integer"),
-                                               ("threshold", "0.5", "a number"),
-                                               ("clip", 1, "True or False"),
+@pytest.mark.parametrize("name, value, kind", [("nms_kernel", 3.0, "cannot be interpreted as an integer"),
+                                               ("top_k", -5, "negative int"),
+                                               ("threshold", "0.5", "must be real number"),
+                                               ("clip", 1, "expected True or False"),
+                                               ("clip", "no", "expected True or False"),
                                                ("scale", (1.0, "x"), "a number or a pair of numbers")])
 def test_a_wrong_type_of_option_is_an_error_naming_it(name, value, kind):
     root = np.zeros((8, 8), np.float32)
     disp = np.zeros((4, 8, 8), np.float32)
-    with pytest.raises(tplsd.InvalidValueError, match=f'decoder option "{name}" must be {kind}, got {value!r}'.replace("(", r"\(").replace(")", r"\)")):
+    with pytest.raises(tplsd.InvalidValueError) as e:
         tplsd.decode(root, disp, **{name: value})
+    assert str(e.value).startswith(f"decoder option '{name}': ") and kind in str(e.value), e.value
+    assert str(e.value).endswith(f"(got {value!r})"), e.value
+
+
+def test_options_take_numpy_values_and_python_numbers_for_their_types():
+    root = np.zeros((8, 8), np.float32)
+    root[4, 3] = 0.75
+    disp = np.zeros((4, 8, 8), np.float32)
+    disp[0, 4, 3], disp[2, 4, 3] = -2, 2
+    want = tplsd.decode(root, disp, scale=(2.0, 3.0), clip=False, threshold=0.5, top_k=3)
+    for kw in [dict(scale=np.array([2.0, 3.0]), clip=np.bool_(False), threshold=np.float32(0.5), top_k=np.int64(3)),
+               dict(scale=[2, 3], clip=False, threshold=0.5, top_k=3)]:
+        got = tplsd.decode(root, disp, **kw)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+    assert tplsd.decode(root, disp, scale=2)[0].tolist() == [[2.0, 8.0, 10.0, 8.0]]

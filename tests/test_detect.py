@@ -108,7 +108,7 @@ def test_detect_function_and_options(mlsd_dir, wireframe):
     assert merged.scores.max() >= r.scores.max() and np.all(merged.scores >= r.scores.min())
     with pytest.raises(tplsd.InvalidValueError, match=r"merge_weight must be in \[0, 1\]"):
         tplsd.Detector(model, spec="mlsd", merge=1.5, merge_weight=2.0)
-    with pytest.raises(tplsd.InvalidValueError, match='unknown decoder option "treshold"'):
+    with pytest.raises(tplsd.InvalidValueError, match="decoder option 'treshold': unknown field"):
         tplsd.Detector(model, spec="mlsd", treshold=0.5)
 
 

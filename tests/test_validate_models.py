@@ -57,7 +57,7 @@ def test_raw_decoding_turns_off_every_refinement_of_the_default_models_spec(mode
 
 def test_validate_models_refuses_bad_options_and_models_up_front(tmp_path, model):
     r = run(model, "--count", "2", "--option", "trimm=0.5", "--out", tmp_path)
-    assert r.returncode != 0 and 'unknown decoder option "trimm"' in r.stderr and not (tmp_path / "results.json").exists()
+    assert r.returncode != 0 and "decoder option 'trimm': unknown field" in r.stderr and not (tmp_path / "results.json").exists()
     r = run(model, "--option", "trim", "--out", tmp_path)
     assert r.returncode != 0 and "expected KEY=VALUE" in r.stderr
     r = run(model, "--option", "trim=half", "--out", tmp_path)

@@ -22,10 +22,11 @@ from ._core import (
     max_image_pixels,
     set_max_image_pixels,
 )
-from .decoding import decode, decode_batch, encode, peaks
+from .decoding import DecodeOptions, decode, decode_batch, decoder_options, encode, peaks
 from .detector import Detection, Detector, default_model_path, detect
 
 __all__ = [
+    "DecodeOptions",
     "Detection",
     "Detector",
     "FormatError",
@@ -40,6 +41,7 @@ __all__ = [
     "__version__",
     "decode",
     "decode_batch",
+    "decoder_options",
     "default_model_path",
     "detect",
     "encode",

@@ -12,6 +12,19 @@ from typing import List, Optional, Sequence
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 
 
+# Decoder options that belong to a model (its outputs, its family's NMS) and have no flag: the
+# other fields of the schema (tplsd.DecodeOptions) are flags of detect and export, by their names.
+MODEL_OWNED_OPTIONS = ("alpha", "logits", "nms_kernel", "scale", "clip", "canonical_order")
+
+
+def _decoder_flags(args: argparse.Namespace) -> dict:
+    """The decoder options given as flags (``--top-k`` for ``top_k``, ...)."""
+    from .decoding import decoder_options
+
+    names = [k for k in decoder_options() if k not in MODEL_OWNED_OPTIONS]
+    return {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}
+
+
 def _expand(inputs: Sequence[str], recursive: bool = False) -> List[Path]:
     """Files as given; directories as their image files, sorted (``recursive``: in subfolders too)."""
     out: List[Path] = []
@@ -141,10 +154,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         print(f"error: {clash}", file=sys.stderr)
         return 2
     try:
-        det = Detector(model, args.spec, provider=args.provider, threads=args.threads,
-                       threshold=args.threshold, top_k=args.top_k, min_length=args.min_length, dedupe=args.dedupe,
-                       snap=args.snap, extend=args.extend, trim=args.trim, merge=args.merge,
-                       merge_weight=args.merge_weight)
+        det = Detector(model, args.spec, provider=args.provider, threads=args.threads, **_decoder_flags(args))
     except TplsdError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -382,8 +392,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"tplsd export: {e}", file=sys.stderr)
         return 2
-    refine = {k: getattr(args, k) for k in ("dedupe", "snap", "extend", "trim", "merge", "merge_weight")
-              if getattr(args, k) is not None}
+    refine = {k: v for k, v in _decoder_flags(args).items() if k != "threshold"}
     cfg["decode"].update(refine)  # calibrate with the decoding the spec will hold
     threshold = args.threshold
     if args.calibrate:
@@ -397,8 +406,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
         print(f"calibrated threshold {threshold:.4f} (best sF10 on the validation set)", file=sys.stderr)
     if args.input_size:
         model.cfg.input_size = int(args.input_size)
-    decode = {k: v for k, v in (("threshold", threshold), ("min_length", args.min_length)) if v is not None}
-    decode.update(refine)
+    decode = {**refine, **({} if threshold is None else {"threshold": threshold})}
     spec = export_onnx(model, args.output, family=args.family or f"tplsd-{cfg['model']['name']}", decode=decode,
                        dynamic=args.dynamic)
     print(f"wrote {args.output} ({Path(args.output).stat().st_size / 1e6:.1f} MB, input {spec['input_size']})",
@@ -534,6 +542,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--threshold", type=_number, help="default score threshold stored in the spec (default 0.25)")
     x.add_argument("--calibrate", action="store_true",
                    help="store instead the threshold at the best sF10 on the checkpoint's validation set")
+    x.add_argument("--top-k", type=_positive_int, help="default maximum number of segments stored in the spec")
     x.add_argument("--min-length", type=_number, help="default minimum length (map pixels) stored in the spec")
     x.add_argument("--dedupe", type=_number, help="default dedupe distance (map pixels) stored in the spec, also used by "
                                                 "--calibrate: drop segments lying on a better one (default 0 = off)")

@@ -7,57 +7,26 @@ column ``c`` has map coordinate ``(c, r)``, and image coordinates are map coordi
 
 from __future__ import annotations
 
-from typing import Optional, Sequence, Tuple, Union
+import sys
+from typing import TYPE_CHECKING, Optional, Sequence, Tuple, TypedDict, Union
 
 import numpy as np
 
 from . import _core
 
+if TYPE_CHECKING:
+    if sys.version_info >= (3, 11):
+        from typing import Unpack
+    else:
+        from typing_extensions import Unpack
+
 Scale = Union[float, Tuple[float, float]]
 
 
-def _f32(a: np.ndarray, name: str) -> np.ndarray:
-    a = np.asarray(a)
-    if a.dtype != np.float32:
-        if not np.issubdtype(a.dtype, np.number):
-            raise _core.InvalidValueError(f"{name} map has dtype {a.dtype}; expected a numeric array")
-        a = a.astype(np.float32)
-    return a
-
-
-def _options(**kw) -> dict:
-    return {k: v for k, v in kw.items() if v is not None}
-
-
-def decode(
-    root: np.ndarray,
-    disp: np.ndarray,
-    line: Optional[np.ndarray] = None,
-    *,
-    spec: Optional[str] = None,
-    alpha: Optional[float] = None,
-    logits: Optional[bool] = None,
-    nms_kernel: Optional[int] = None,
-    threshold: Optional[float] = None,
-    top_k: Optional[int] = None,
-    min_length: Optional[float] = None,
-    dedupe: Optional[float] = None,
-    snap: Optional[float] = None,
-    extend: Optional[float] = None,
-    trim: Optional[float] = None,
-    merge: Optional[float] = None,
-    merge_weight: Optional[float] = None,
-    scale: Optional[Scale] = None,
-    clip: Optional[bool] = None,
-    canonical_order: Optional[bool] = None,
-) -> Tuple[np.ndarray, np.ndarray]:
-    """Decode one image's maps into ``(lines, scores)``: lines ``(N, 4)`` as ``x1, y1, x2, y2``,
-    scores ``(N,)``, best first.
-
-    ``root`` and ``line`` are ``(H, W)`` (or with unit batch/channel axes, NCHW or NHWC); ``disp``
-    is ``(4, H, W)`` or ``(H, W, 4)`` (optionally with a batch axis of 1). Float32 arrays are read
-    without a copy. ``spec`` picks the family defaults (``"tplsd"``, the default, or ``"mlsd"``);
-    any other keyword overrides one setting:
+class DecodeOptions(TypedDict, total=False):
+    """The decoder's options, each overriding the spec's (or preset's) value; ``None`` leaves it.
+    The Rust ``DecodeConfig`` is the schema: its fields, types and ranges (``decoder_options()``
+    gives a preset's values; a test checks this declaration against it field by field).
 
     - ``alpha`` PFM exponent, score = root * line**alpha (tplsd 0.5, mlsd 0; 0 disables)
     - ``logits`` apply the sigmoid to root and line maps first (False)
@@ -70,27 +39,78 @@ def decode(
       ``encode(..., along_radius > 0)``, whose roots along a segment all point at its ends)
     - ``snap`` move each segment sideways onto the line map's ridge, at most this many map pixels
       at either end (a weighted straight-line fit of the ridge along the segment's middle 70%;
-      the length is kept). Needs ``line`` (0 = off; the packaged default model's spec: 3)
+      the length is kept). Needs ``line`` (0 = off)
     - ``extend`` then grow each end straight on while the line map's ridge continues ahead (its
       highest value within 1.5 map pixels across the segment above ``extend``, and not at the edge
-      of that range), stopping 1.5 map pixels short of where it ends. Needs ``line`` (0 = off;
-      the packaged default model's spec: 0.5)
+      of that range), stopping 1.5 map pixels short of where it ends. A line-map value, not a
+      length. Needs ``line`` (0 = off)
     - ``trim`` then pull back each end that runs past the ridge: stepping inward one map pixel at
       a time, over at most a third of the segment, the end moves to one map pixel short of the
       first point that passes ``extend``'s ridge test with threshold ``trim``; unchanged when none
-      does. Needs ``line``; use it with ``snap``, which puts the segment on the ridge first (0 = off;
-      the packaged default model's spec: 0.5)
+      does. A line-map value. Needs ``line``; use it with ``snap``, which puts the segment on the
+      ridge first (0 = off)
     - ``merge`` then merge each segment into a better one it lies along: both its ends within this
       many map pixels of that segment, or of its line with directions within 3 degrees and
       overlapping extents (the better one grows to cover both). A long line found at several
-      roots comes out once, whole, and ranks higher (0 = off; the packaged default model's spec:
-      1.5)
+      roots comes out once, whole, and ranks higher (0 = off)
     - ``merge_weight`` how much a merged segment raises the score ``s`` of the one it joins:
       ``1 - (1 - s) * prod(1 - merge_weight * s_i)`` over the joined scores ``s_i``, read as
       probabilities (in [0, 1]; 0.2; 0 merges without changing scores)
     - ``scale`` map-to-image scale, a number or ``(sx, sy)`` (1)
     - ``clip`` clip segments to ``[0, W*sx] x [0, H*sy]`` (True)
     - ``canonical_order`` start = left-most endpoint, the upper one if vertical (True)
+    """
+
+    alpha: Optional[float]
+    logits: Optional[bool]
+    nms_kernel: Optional[int]
+    threshold: Optional[float]
+    top_k: Optional[int]
+    min_length: Optional[float]
+    dedupe: Optional[float]
+    snap: Optional[float]
+    extend: Optional[float]
+    trim: Optional[float]
+    merge: Optional[float]
+    merge_weight: Optional[float]
+    scale: Optional[Scale]
+    clip: Optional[bool]
+    canonical_order: Optional[bool]
+
+
+def decoder_options(spec: str = "tplsd") -> DecodeOptions:
+    """A preset's decoder options (``"tplsd"`` or ``"mlsd"``), as the Rust decoder holds them.
+
+    >>> import tplsd
+    >>> tplsd.decoder_options("mlsd")["top_k"], tplsd.decoder_options()["nms_kernel"]
+    (200, 5)
+    """
+    return _core.decoder_options(spec)
+
+
+def _f32(a: np.ndarray, name: str) -> np.ndarray:
+    a = np.asarray(a)
+    if a.dtype != np.float32:
+        if not np.issubdtype(a.dtype, np.number):
+            raise _core.InvalidValueError(f"{name} map has dtype {a.dtype}; expected a numeric array")
+        a = a.astype(np.float32)
+    return a
+
+
+def _options(options: dict) -> dict:
+    return {k: v for k, v in options.items() if v is not None}
+
+
+def decode(root: np.ndarray, disp: np.ndarray, line: Optional[np.ndarray] = None, *, spec: Optional[str] = None,
+           **options: Unpack[DecodeOptions]) -> Tuple[np.ndarray, np.ndarray]:
+    """Decode one image's maps into ``(lines, scores)``: lines ``(N, 4)`` as ``x1, y1, x2, y2``,
+    scores ``(N,)``, best first.
+
+    ``root`` and ``line`` are ``(H, W)`` (or with unit batch/channel axes, NCHW or NHWC); ``disp``
+    is ``(4, H, W)`` or ``(H, W, 4)`` (optionally with a batch axis of 1). Float32 arrays are read
+    without a copy. ``spec`` picks the family defaults (``"tplsd"``, the default, or ``"mlsd"``);
+    ``options`` (:class:`DecodeOptions`) override single settings. An unknown option, or a value of
+    the wrong type, raises ``InvalidValueError`` naming it.
 
     >>> import numpy as np, tplsd
     >>> root = np.zeros((8, 8), np.float32); root[4, 3] = 0.75
@@ -99,47 +119,28 @@ def decode(
     >>> lines.tolist(), scores.tolist()
     ([[2.0, 8.0, 10.0, 8.0]], [0.75])
     """
-    opts = _options(alpha=alpha, logits=logits, nms_kernel=nms_kernel, threshold=threshold, top_k=top_k,
-                    min_length=min_length, dedupe=dedupe, snap=snap, extend=extend, trim=trim, merge=merge,
-                    merge_weight=merge_weight, scale=scale, clip=clip,
-                    canonical_order=canonical_order)
     line = None if line is None else _f32(line, "line")
-    return _core.decode(_f32(root, "root"), _f32(disp, "displacement"), line, spec, opts)
+    return _core.decode(_f32(root, "root"), _f32(disp, "displacement"), line, spec, _options(options))
 
 
-def peaks(
-    root: np.ndarray,
-    disp: np.ndarray,
-    line: Optional[np.ndarray] = None,
-    *,
-    spec: Optional[str] = None,
-    alpha: Optional[float] = None,
-    logits: Optional[bool] = None,
-    nms_kernel: Optional[int] = None,
-    threshold: Optional[float] = None,
-    top_k: Optional[int] = None,
-) -> Tuple[np.ndarray, np.ndarray]:
+def peaks(root: np.ndarray, disp: np.ndarray, line: Optional[np.ndarray] = None, *, spec: Optional[str] = None,
+          **options: Unpack[DecodeOptions]) -> Tuple[np.ndarray, np.ndarray]:
     """The root points that :func:`decode` turns into segments: ``(rows_cols (N, 2) int64,
     scores (N,))``, best first (ties: lower row-major index first). Same options as
-    :func:`decode`."""
-    opts = _options(alpha=alpha, logits=logits, nms_kernel=nms_kernel, threshold=threshold, top_k=top_k)
+    :func:`decode` (of which ``alpha``, ``logits``, ``nms_kernel``, ``threshold`` and ``top_k``
+    act here)."""
     line = None if line is None else _f32(line, "line")
-    return _core.peaks(_f32(root, "root"), _f32(disp, "displacement"), line, spec, opts)
+    return _core.peaks(_f32(root, "root"), _f32(disp, "displacement"), line, spec, _options(options))
 
 
-def decode_batch(
-    roots: np.ndarray,
-    disps: np.ndarray,
-    lines: Optional[np.ndarray] = None,
-    *,
-    spec: Optional[str] = None,
-    **options,
-) -> Sequence[Tuple[np.ndarray, np.ndarray]]:
+def decode_batch(roots: np.ndarray, disps: np.ndarray, lines: Optional[np.ndarray] = None, *,
+                 spec: Optional[str] = None, **options: Unpack[DecodeOptions]) -> Sequence[Tuple[np.ndarray, np.ndarray]]:
     """Decode a batch in parallel: ``roots`` ``(N, ...)``, ``disps`` ``(N, ...)``, ``lines``
     ``(N, ...)``, each item laid out as :func:`decode` accepts. Returns one ``(lines, scores)`` per
-    image. ``options`` are :func:`decode`'s keywords; an unknown one raises ``InvalidValueError``."""
+    image. ``options`` are :func:`decode`'s; an error names the image (``"image 3: ..."``) and keeps
+    its kind."""
     lines = None if lines is None else _f32(lines, "line")
-    return _core.decode_batch(_f32(roots, "root"), _f32(disps, "displacement"), lines, spec, _options(**options))
+    return _core.decode_batch(_f32(roots, "root"), _f32(disps, "displacement"), lines, spec, _options(options))
 
 
 def encode(lines, image_size: Tuple[float, float], map_size: Tuple[int, int] = (320, 320), *, sigma: float = 1.0,

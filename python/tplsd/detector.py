@@ -6,11 +6,20 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Optional, Union
+import sys
+from typing import TYPE_CHECKING, Any, Dict, Optional, Union
 
 import numpy as np
 
 from . import _core, _runtime
+
+if TYPE_CHECKING:
+    if sys.version_info >= (3, 11):
+        from typing import Unpack
+    else:
+        from typing_extensions import Unpack
+
+    from .decoding import DecodeOptions
 
 ImageLike = Union[str, os.PathLike, np.ndarray, Any]  # Any: a PIL image
 
@@ -153,7 +162,7 @@ class Detector:
     (``"tplsd"``, ``"mlsd"``) or a JSON file; by default the spec stored in the model's metadata by
     ``tplsd export``. ``provider`` is ``"cpu"`` or ``"cuda[:N]"``; ``threads`` the ONNX Runtime
     intra-op threads (0: its default). Decoder settings given here (``threshold``, ``top_k``,
-    ``min_length``, ``dedupe``, ...) replace the spec's defaults for every call; a bad one raises
+    ``min_length``, ``dedupe``, ...: :class:`~tplsd.DecodeOptions`) replace the spec's defaults for every call; a bad one raises
     here, not at the first call.
 
     >>> det = tplsd.Detector("mlsd_tiny_512_maps.onnx", spec="mlsd")   # doctest: +SKIP
@@ -162,7 +171,7 @@ class Detector:
     """
 
     def __init__(self, model: Union[str, os.PathLike, bytes, None] = None, spec: Optional[str] = None, *,
-                 provider: str = "cpu", threads: int = 0, **options):
+                 provider: str = "cpu", threads: int = 0, **options: Unpack[DecodeOptions]):
         _runtime.ensure()
         if model is None:
             model = _default_or_raise()
@@ -201,10 +210,10 @@ class Detector:
         """``(height, width)`` images are resized to."""
         return self._det.input_size
 
-    def __call__(self, image: ImageLike, **options) -> Detection:
+    def __call__(self, image: ImageLike, **options: Unpack[DecodeOptions]) -> Detection:
         return self.detect(image, **options)
 
-    def detect(self, image: ImageLike, **options) -> Detection:
+    def detect(self, image: ImageLike, **options: Unpack[DecodeOptions]) -> Detection:
         """Detect the segments of one image: a path, a numpy array ``(H, W)`` / ``(H, W, 3|4)``
         (uint8, uint16 or float in 0..1; float values outside 0..1, NaN or infinity are refused)
         or a PIL image. ``options`` override decoder settings (``scale`` is the detector's own)."""
@@ -253,7 +262,7 @@ _cache: Dict[Any, Detector] = {}
 
 
 def detect(image: ImageLike, model: Union[str, os.PathLike, None] = None, *, spec: Optional[str] = None,
-           **options) -> Detection:
+           **options: Unpack[DecodeOptions]) -> Detection:
     """Detect line segments in one image with ``model`` (default: the packaged model).
 
     Detectors are cached per ``(model, spec)``; ``options`` are decoder settings such as

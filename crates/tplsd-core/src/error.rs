@@ -57,6 +57,22 @@ impl Error {
     pub(crate) fn format(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
         Error::Format { path: path.into(), message: message.into() }
     }
+
+    /// The same kind of error, its message led by `what` (`"image 3"`, say).
+    pub fn context(self, what: &str) -> Self {
+        let lead = |m: String| format!("{what}: {m}");
+        match self {
+            Error::Shape(m) => Error::Shape(lead(m)),
+            Error::InvalidValue(m) => Error::InvalidValue(lead(m)),
+            Error::NonFinite(m) => Error::NonFinite(lead(m)),
+            Error::Runtime(m) => Error::Runtime(lead(m)),
+            Error::Model(m) => Error::Model(lead(m)),
+            Error::Image { path, message } => Error::Image { path, message: lead(message) },
+            Error::Format { path, message } => Error::Format { path, message: lead(message) },
+            // The path names what failed already; io::Error has no message to lead.
+            e @ Error::Io { .. } => e,
+        }
+    }
 }
 
 impl From<ort::Error> for Error {

@@ -6,12 +6,12 @@ use image::DynamicImage;
 use ndarray::{Array1, Array2, ArrayViewD};
 use numpy::{
     IntoPyArray, PyArray1, PyArray2, PyArrayDyn, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
-    PyReadonlyArrayDyn, PyUntypedArrayMethods,
+    PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods,
 };
 use pyo3::create_exception;
 use pyo3::exceptions::PyException;
 use pyo3::prelude::*;
-use pyo3::types::{PyDict, PyDictMethods};
+use pyo3::types::{PyBool, PyDict, PyDictMethods};
 use tplsd_core::infer::{self, Detector as CoreDetector, ModelSpec};
 use tplsd_core::metrics::{EvalConfig, Evaluator as CoreEvaluator, Sample};
 use tplsd_core::{DecodeConfig, Error, Maps, Segment};
@@ -42,7 +42,8 @@ fn to_py(e: Error) -> PyErr {
     }
 }
 
-/// Decoder settings from a preset name and a dict of overrides (keys as the `DecodeConfig` fields).
+/// Decoder settings from a preset name and a dict of overrides. The dict is read by serde into
+/// `DecodeConfig`, whose fields are the one schema of the options; `None` values are skipped.
 fn decode_config(
     base: DecodeConfig,
     preset: Option<&str>,
@@ -52,46 +53,47 @@ fn decode_config(
         Some(p) => DecodeConfig::preset(p).map_err(to_py)?,
         None => base,
     };
-    if let Some(d) = overrides {
+    if let Some(d) = overrides.filter(|d| !d.is_empty()) {
+        let current = pythonize::pythonize(d.py(), &c)?.cast_into::<PyDict>()?;
+        // serde reads any value as a bool by its truth; an option that is a bool takes only one
+        // (or numpy's).
+        let is_bool = |v: &Bound<'_, PyAny>| {
+            v.is_instance_of::<PyBool>() || v.get_type().name().is_ok_and(|n| n == "bool_" || n == "bool")
+        };
         for (k, v) in d.iter() {
-            if v.is_none() {
-                continue;
-            }
-            let key: String = k.extract()?;
-            // A value of the wrong type names the option, as a bad value does.
-            let bad = |kind: &str| {
-                let shown = v.repr().map(|r| r.to_string()).unwrap_or_else(|_| "?".into());
-                InvalidValueError::new_err(format!("decoder option {key:?} must be {kind}, got {shown}"))
-            };
-            let num = || v.extract::<f32>().map_err(|_| bad("a number"));
-            let int = || v.extract::<usize>().map_err(|_| bad("a non-negative integer"));
-            let flag = || v.extract::<bool>().map_err(|_| bad("True or False"));
-            match key.as_str() {
-                "alpha" => c.alpha = num()?,
-                "logits" => c.logits = flag()?,
-                "nms_kernel" => c.nms_kernel = int()?,
-                "threshold" => c.threshold = num()?,
-                "top_k" => c.top_k = Some(int()?),
-                "min_length" => c.min_length = num()?,
-                "dedupe" => c.dedupe = num()?,
-                "snap" => c.snap = num()?,
-                "extend" => c.extend = num()?,
-                "trim" => c.trim = num()?,
-                "merge" => c.merge = num()?,
-                "merge_weight" => c.merge_weight = num()?,
-                "scale" => {
-                    c.scale = match v.extract::<f32>() {
-                        Ok(s) => [s, s],
-                        Err(_) => v.extract().map_err(|_| bad("a number or a pair of numbers"))?,
-                    }
-                }
-                "clip" => c.clip = flag()?,
-                "canonical_order" => c.canonical_order = flag()?,
-                other => {
-                    return Err(InvalidValueError::new_err(format!("unknown decoder option {other:?}")));
-                }
+            if current.get_item(&k)?.is_some_and(|now| now.is_instance_of::<PyBool>()) && !is_bool(&v) && !v.is_none() {
+                return Err(InvalidValueError::new_err(format!(
+                    "decoder option {}: expected True or False (got {})",
+                    k.repr()?,
+                    v.repr()?
+                )));
             }
         }
+        let with = |key: Option<&Bound<'_, PyAny>>| -> PyResult<Result<DecodeConfig, String>> {
+            let merged = current.copy()?;
+            for (k, v) in d.iter().filter(|(k, v)| !v.is_none() && key.is_none_or(|key| key.eq(k).unwrap_or(false))) {
+                // numpy arrays (a scale, say) as the lists serde reads
+                let v = if v.is_instance_of::<PyUntypedArray>() { v.call_method0("tolist")? } else { v };
+                merged.set_item(k, v)?;
+            }
+            Ok(pythonize::depythonize::<DecodeConfig>(merged.as_any()).map_err(|e| e.to_string()))
+        };
+        c = match with(None)? {
+            Ok(c) => c,
+            // Name the option at fault: the first that fails on its own.
+            Err(e) => {
+                for (k, v) in d.iter() {
+                    if let Err(e) = with(Some(&k))? {
+                        return Err(InvalidValueError::new_err(format!(
+                            "decoder option {}: {e} (got {})",
+                            k.repr()?,
+                            v.repr()?
+                        )));
+                    }
+                }
+                return Err(InvalidValueError::new_err(format!("decoder options: {e}")));
+            }
+        };
     }
     c.validate().map_err(to_py)?;
     Ok(c)
@@ -186,6 +188,14 @@ fn peaks<'py>(
     let rc = Array2::from_shape_fn((p.len(), 2), |(i, k)| if k == 0 { p[i].row as i64 } else { p[i].col as i64 });
     let scores = Array1::from_iter(p.iter().map(|q| q.score));
     Ok((rc.into_pyarray(py), scores.into_pyarray(py)))
+}
+
+/// decoder_options(preset="tplsd") -> dict: a preset's decoder settings, the fields of the Rust
+/// `DecodeConfig` (the schema of every decoder option).
+#[pyfunction]
+#[pyo3(signature = (preset="tplsd"))]
+fn decoder_options<'py>(py: Python<'py>, preset: &str) -> PyResult<Bound<'py, PyAny>> {
+    Ok(pythonize::pythonize(py, &DecodeConfig::preset(preset).map_err(to_py)?)?)
 }
 
 /// init_runtime(path=None) -> str: loads ONNX Runtime (once per process), returns the library path.
@@ -589,6 +599,7 @@ fn max_image_pixels() -> u64 {
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let py = m.py();
     m.add_function(wrap_pyfunction!(decode, m)?)?;
+    m.add_function(wrap_pyfunction!(decoder_options, m)?)?;
     m.add_function(wrap_pyfunction!(encode, m)?)?;
     m.add_function(wrap_pyfunction!(preprocess, m)?)?;
     m.add_function(wrap_pyfunction!(decode_batch, m)?)?;

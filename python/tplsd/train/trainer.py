@@ -234,7 +234,7 @@ def validate(model, dataset, device, cfg, batch_size: int = 8, progress: bool = 
             scale = size / maps[0].shape[-1]
             # every [decode] setting is a decoder option of that name (the config accepts no others)
             dec = decode_batch(maps[0][:, 0], maps[1], maps[2][:, 0], spec="tplsd", scale=scale,
-                               **{k: float(v) for k, v in cfg["decode"].items()})
+                               **cfg["decode"])
             preds, gts = [], []
             for (lines, scores), gt in zip(dec, batch["lines"]):
                 name = f"{k:06d}"

@@ -1,0 +1,306 @@
+//! Tri-point decoding: from a root-point map, an optional line map and a displacement map to
+//! line segments.
+//!
+//! The pipeline, per image:
+//! 1. score = f(root) * f(line)^alpha (PFM; `f` is the sigmoid when the maps are logits);
+//! 2. a pixel is a peak when its score equals the maximum of the `k x k` window around it
+//!    (max-pool NMS; the window is cut at the map border, as with PyTorch's `max_pool2d` padding);
+//! 3. peaks with score > `threshold` are ranked by descending score, ties by ascending row-major
+//!    index, and the first `top_k` kept;
+//! 4. each peak `(c, r)` gives `start = (c, r) + disp[0..2]`, `end = (c, r) + disp[2..4]` in map
+//!    pixels; segments not longer than `min_length` map pixels are dropped;
+//! 5. with a line map and `snap`, `extend` or `trim` on (not in the paper), each segment is moved
+//!    sideways onto the line map's ridge, its ends grown along the ridge, and ends past the ridge
+//!    pulled back, in that order;
+//! 6. with `dedupe > 0` (not in the paper), a segment whose two endpoints both lie within `dedupe`
+//!    map pixels of a better segment already kept is dropped as a duplicate or a piece of it;
+//! 7. with `merge > 0` (not in the paper), the segments left are merged in score order: one that
+//!    lies along a better one (both ends within `merge` map pixels of it, or of its line at an
+//!    angle under 3 degrees with their extents overlapping) is joined to it, which grows to cover
+//!    both and gains confidence: its score becomes `1 - (1 - s) * prod(1 - merge_weight * s_i)`
+//!    over the segments joined to it; the segments are then re-ranked by these scores;
+//! 8. coordinates are scaled to the image, clipped to it and put in canonical endpoint order.
+//!
+
+mod config;
+mod maps;
+mod merge;
+mod peaks;
+mod refine;
+
+use ndarray::Axis;
+use rayon::prelude::*;
+
+pub use config::DecodeConfig;
+pub use maps::Maps;
+pub use peaks::{Peak, peaks};
+
+use crate::{Error, Result, Segment};
+use merge::merge;
+use peaks::{key_index, key_score, select, sort_keys};
+use refine::{extend, snap, trim};
+
+/// Decodes one image's maps into segments sorted by descending score.
+///
+/// ```
+/// use ndarray::{Array2, Array3};
+/// use tplsd_core::decode::{decode, DecodeConfig, Maps};
+///
+/// let mut root = Array2::<f32>::zeros((8, 8));
+/// root[[4, 3]] = 0.9; // a root point at x = 3, y = 4
+/// let mut disp = Array3::<f32>::zeros((4, 8, 8));
+/// disp[[0, 4, 3]] = -2.0; // start = (1, 4)
+/// disp[[2, 4, 3]] = 2.0; // end = (5, 4)
+/// let maps = Maps::new(root.view(), disp.view(), None).unwrap();
+/// let segments = decode(&maps, &DecodeConfig { scale: [2.0, 2.0], ..DecodeConfig::tplsd() }).unwrap();
+/// assert_eq!(segments[0].to_array(), [2.0, 8.0, 10.0, 8.0]);
+/// ```
+pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
+    let (h, w) = maps.dim();
+    let (bw, bh) = (w as f32 * cfg.scale[0], h as f32 * cfg.scale[1]);
+    let (mut keys, row_major) = select(maps, cfg)?;
+    sort_keys(&mut keys, row_major);
+    if let (None, Some((name, v))) = (&maps.line, cfg.needs_line_map()) {
+        return Err(Error::InvalidValue(format!("{name} = {v} needs a line map; these maps have none")));
+    }
+    let channels = [0, 1, 2, 3].map(|c| maps.disp.index_axis(Axis(0), c));
+    let reach_limit = 2.0 * ((w * w + h * h) as f32).sqrt();
+    let mut kept: Vec<Segment> = Vec::with_capacity(keys.len()); // in map pixels, best first
+    for &key in &keys {
+        let (row, col) = (key_index(key) / w, key_index(key) % w);
+        let d = channels.each_ref().map(|ch| ch[[row, col]]);
+        if !d.iter().all(|v| v.is_finite()) {
+            return Err(Error::NonFinite(format!("displacement at row {row}, column {col} is {d:?}")));
+        }
+        // Length from the displacements, as M-LSD computes it, so that the filter matches exactly.
+        if cfg.min_length > 0.0 && ((d[0] - d[2]).powi(2) + (d[1] - d[3]).powi(2)).sqrt() <= cfg.min_length {
+            continue;
+        }
+        let (x, y) = (col as f32, row as f32);
+        let mut m = Segment::new(x + d[0], y + d[1], x + d[2], y + d[3], key_score(key)); // map pixels
+        // The refinements sample along the segment, so their time grows with its length: one
+        // longer than twice the map's diagonal cannot follow the map's ridge and is left as it is
+        // (a displacement of 1e7 took seconds in snap, found by fuzzing).
+        let refinable = m.length() <= reach_limit;
+        if let Some(line) = maps.line.as_ref().filter(|_| refinable) {
+            if cfg.snap > 0.0 {
+                // The reach is sampled across the segment: beyond the map's size it finds nothing
+                // more (and a reach of 1e30 never returned; found by fuzzing).
+                m = snap(m, line, cfg.logits, cfg.snap.min(reach_limit));
+            }
+            if cfg.extend > 0.0 {
+                m = extend(m, line, cfg.logits, cfg.extend);
+            }
+            if cfg.trim > 0.0 {
+                m = trim(m, line, cfg.logits, cfg.trim);
+            }
+        }
+        if cfg.dedupe > 0.0 {
+            let covered =
+                |k: &Segment| k.distance_to_point(m.start) <= cfg.dedupe && k.distance_to_point(m.end) <= cfg.dedupe;
+            if kept.iter().any(covered) {
+                continue;
+            }
+        }
+        kept.push(m);
+    }
+    if cfg.merge > 0.0 {
+        kept = merge(&kept, cfg.merge, cfg.merge_weight);
+    }
+    let [sx, sy] = cfg.scale;
+    let inside = |v: glam::Vec2| v.x >= 0.0 && v.y >= 0.0 && v.x <= bw && v.y <= bh;
+    kept.into_iter()
+        .map(|m| {
+            let mut s = Segment::new(m.start.x * sx, m.start.y * sy, m.end.x * sx, m.end.y * sy, m.score);
+            // Finite displacements can still overflow f32 once added and scaled (found by fuzzing).
+            if !(s.start.is_finite() && s.end.is_finite()) {
+                return Err(Error::NonFinite(format!(
+                    "a segment's endpoints overflow: {:?} to {:?} map pixels at scale {:?}",
+                    m.start, m.end, cfg.scale
+                )));
+            }
+            if cfg.clip && !(inside(s.start) && inside(s.end)) {
+                // The root point lies inside the image, so some part of the segment always does
+                // (and a merged segment contains its best piece, which has a root inside).
+                s = s.clipped(bw, bh).unwrap_or(s);
+            }
+            Ok(if cfg.canonical_order { s.canonical() } else { s })
+        })
+        .collect()
+}
+
+/// Decodes many images in parallel (rayon). The result for image `i` is at index `i`; an error
+/// keeps its kind and names the image (`"image 3: ..."`).
+pub fn decode_batch(maps: &[Maps], cfg: &DecodeConfig) -> Result<Vec<Vec<Segment>>> {
+    cfg.validate()?;
+    maps.par_iter().enumerate().map(|(i, m)| decode(m, cfg).map_err(|e| e.context(&format!("image {i}")))).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::{Array2, Array3};
+
+    #[test]
+    fn a_segment_far_longer_than_the_map_is_not_refined() {
+        // Found by fuzzing: snap sampled the whole length of a 2e7-pixel segment (seconds; 1e30
+        // never ended). Such a segment is left as decoded.
+        let mut root = Array2::<f32>::zeros((8, 8));
+        root[[4, 4]] = 0.9;
+        let line = Array2::<f32>::from_elem((8, 8), 0.9);
+        let mut disp = Array3::<f32>::zeros((4, 8, 8));
+        disp[[0, 4, 4]] = -1e30;
+        disp[[2, 4, 4]] = 1e30;
+        let m = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
+        let cfg =
+            DecodeConfig { threshold: 0.5, snap: 3.0, extend: 0.5, trim: 0.5, clip: false, ..DecodeConfig::tplsd() };
+        let got = decode(&m, &cfg).unwrap(); // without the limit, this call does not return
+        assert_eq!(got[0].start.x, 4.0 - 1e30);
+        // A snap reach far beyond the map is the map's size (1e30 never returned either).
+        let mut disp = Array3::<f32>::zeros((4, 8, 8));
+        disp[[0, 4, 4]] = -3.0;
+        disp[[2, 4, 4]] = 3.0;
+        let m = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
+        let huge = DecodeConfig { threshold: 0.5, snap: 1e30, ..DecodeConfig::tplsd() };
+        let within = DecodeConfig { snap: 2.0 * 128f32.sqrt(), ..huge.clone() };
+        assert_eq!(decode(&m, &huge).unwrap(), decode(&m, &within).unwrap());
+    }
+
+    #[test]
+    fn endpoints_that_overflow_f32_are_an_error() {
+        // Found by fuzz/fuzz_targets/decode.rs: finite, huge displacements times the scale.
+        let mut root = Array2::<f32>::zeros((4, 4));
+        root[[1, 1]] = 0.9;
+        let mut disp = Array3::<f32>::zeros((4, 4, 4));
+        disp[[1, 1, 1]] = 3.0e38;
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        let cfg = DecodeConfig { scale: [8.0, 16.0], clip: false, ..DecodeConfig::tplsd() };
+        assert!(matches!(decode(&m, &cfg), Err(Error::NonFinite(e)) if e.contains("overflow")));
+    }
+
+    #[test]
+    fn nan_is_an_error_not_a_panic() {
+        let mut root = Array2::<f32>::zeros((4, 4));
+        root[[1, 2]] = f32::NAN;
+        let disp = Array3::zeros((4, 4, 4));
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        let e = decode(&m, &DecodeConfig::tplsd()).unwrap_err();
+        assert!(e.to_string().contains("row 1, column 2"), "{e}");
+    }
+
+    #[test]
+    fn nan_displacement_at_a_peak_is_an_error() {
+        let mut root = Array2::<f32>::zeros((4, 4));
+        root[[1, 1]] = 0.9;
+        let mut disp = Array3::zeros((4, 4, 4));
+        disp[[3, 1, 1]] = f32::INFINITY;
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        assert!(matches!(decode(&m, &DecodeConfig::tplsd()), Err(Error::NonFinite(_))));
+    }
+
+    #[test]
+    fn a_batch_error_keeps_its_kind_and_names_the_image() {
+        let root = Array2::<f32>::zeros((4, 4));
+        let mut bad = root.clone();
+        bad[[2, 3]] = f32::NAN;
+        let disp = Array3::zeros((4, 4, 4));
+        let ok = Maps::new(root.view(), disp.view(), None).unwrap();
+        let nan = Maps::new(bad.view(), disp.view(), None).unwrap();
+        let e = decode_batch(&[ok.clone(), ok, nan], &DecodeConfig::tplsd()).unwrap_err();
+        assert!(
+            matches!(&e, Error::NonFinite(m) if m.starts_with("image 2: ") && m.contains("row 2, column 3")),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn empty_maps_give_no_segments() {
+        let root = Array2::<f32>::zeros((0, 5));
+        let disp = Array3::zeros((4, 0, 5));
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        assert!(decode(&m, &DecodeConfig::tplsd()).unwrap().is_empty());
+    }
+
+    #[test]
+    fn bad_config_and_shapes_are_errors() {
+        let root = Array2::<f32>::zeros((4, 4));
+        let disp = Array3::zeros((4, 4, 5));
+        assert!(Maps::new(root.view(), disp.view(), None).is_err());
+        let disp = Array3::zeros((4, 4, 4));
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        assert!(decode(&m, &DecodeConfig { nms_kernel: 4, ..Default::default() }).is_err());
+        assert!(DecodeConfig::preset("nope").is_err());
+    }
+
+    #[test]
+    fn top_k_zero_and_length_filter() {
+        let mut root = Array2::<f32>::zeros((8, 8));
+        root[[1, 1]] = 0.9;
+        root[[6, 6]] = 0.8;
+        let mut disp = Array3::<f32>::zeros((4, 8, 8));
+        disp[[2, 6, 6]] = 5.0; // long segment at the second peak only
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        let cfg = DecodeConfig { min_length: 1.0, ..DecodeConfig::tplsd() };
+        let s = decode(&m, &cfg).unwrap();
+        assert_eq!(s.len(), 1);
+        assert_eq!(s[0].score, 0.8);
+        assert!(decode(&m, &DecodeConfig { top_k: Some(0), ..cfg }).unwrap().is_empty());
+    }
+
+    /// The straightforward reference: decode without `dedupe`, then drop, in score order, every
+    /// segment both of whose endpoints lie within `d` of a segment kept before it.
+    fn dedupe_reference(all: &[Segment], d: f32) -> Vec<Segment> {
+        let mut kept: Vec<Segment> = Vec::new();
+        for s in all {
+            let near = |k: &Segment, p: glam::Vec2| {
+                let (a, b) = (k.start, k.end);
+                let t = ((p - a).dot(b - a) / (b - a).length_squared().max(1e-12)).clamp(0.0, 1.0);
+                (a + (b - a) * t - p).length() <= d
+            };
+            if !kept.iter().any(|k| near(k, s.start) && near(k, s.end)) {
+                kept.push(*s);
+            }
+        }
+        kept
+    }
+
+    #[test]
+    fn dedupe_drops_covered_segments_like_the_reference() {
+        // A horizontal segment from x = 2 to 14 on row 8, found at three roots along it, and a
+        // crossing vertical one: the pieces go, the crossing segment stays.
+        let mut root = Array2::<f32>::zeros((16, 16));
+        let mut disp = Array3::<f32>::zeros((4, 16, 16));
+        for (col, score) in [(8usize, 0.9f32), (4, 0.8), (12, 0.7)] {
+            root[[8, col]] = score;
+            disp[[0, 8, col]] = 2.0 - col as f32 + 0.3;
+            disp[[2, 8, col]] = 14.0 - col as f32 - 0.2;
+        }
+        root[[3, 6]] = 0.6;
+        disp[[1, 3, 6]] = -2.0;
+        disp[[3, 3, 6]] = 9.0;
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        let all = decode(&m, &DecodeConfig::tplsd()).unwrap();
+        assert_eq!(all.len(), 4);
+        let got = decode(&m, &DecodeConfig { dedupe: 1.0, ..DecodeConfig::tplsd() }).unwrap();
+        assert_eq!(got.iter().map(|s| s.score).collect::<Vec<_>>(), vec![0.9, 0.6]);
+        assert!(decode(&m, &DecodeConfig { dedupe: -1.0, ..DecodeConfig::tplsd() }).is_err());
+
+        // Random maps, where `dedupe` acts in map pixels (scale 1).
+        let mut state = 5u64;
+        let mut rnd = move || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 11) as f32 / (1u64 << 53) as f32
+        };
+        for _ in 0..20 {
+            let root = Array2::from_shape_fn((24, 24), |_| rnd());
+            let disp = Array3::from_shape_fn((4, 24, 24), |_| (rnd() - 0.5) * 12.0);
+            let m = Maps::new(root.view(), disp.view(), None).unwrap();
+            let cfg = DecodeConfig { nms_kernel: 1, threshold: 0.3, clip: false, ..DecodeConfig::tplsd() };
+            let all = decode(&m, &DecodeConfig { canonical_order: false, ..cfg.clone() }).unwrap();
+            let want = dedupe_reference(&all, 2.0);
+            let got = decode(&m, &DecodeConfig { dedupe: 2.0, canonical_order: false, ..cfg }).unwrap();
+            assert!(want.len() < all.len());
+            assert_eq!(got, want);
+        }
+    }
+}

@@ -1,0 +1,254 @@
+//! Step 5: moving segments onto the line map's ridge (`snap`), growing their ends along it
+//! (`extend`) and pulling back ends past it (`trim`).
+
+use ndarray::ArrayView2;
+
+use super::peaks::sigmoid;
+use crate::Segment;
+
+/// Spacing of the offsets [`snap`] tries across a segment, in map pixels.
+const SNAP_STEP: f64 = 0.25;
+/// The share of a segment's length at each end that [`snap`] leaves out: near a junction the
+/// ridge of the other line would pull the fit.
+const SNAP_MARGIN: f64 = 0.15;
+
+/// The line map at `p` (map coordinates), bilinear; pixels outside the map count as 0.
+fn bilinear(line: &ArrayView2<f32>, p: glam::DVec2, logits: bool) -> f64 {
+    let (h, w) = line.dim();
+    let (x0, y0) = (p.x.floor(), p.y.floor());
+    let (fx, fy) = (p.x - x0, p.y - y0);
+    let mut v = 0.0;
+    // This order of the four terms is the reference's (tests/reference.py), for equal sums.
+    for (dx, dy, wt) in
+        [(0, 0, (1.0 - fx) * (1.0 - fy)), (1, 0, fx * (1.0 - fy)), (0, 1, (1.0 - fx) * fy), (1, 1, fx * fy)]
+    {
+        let (xi, yi) = (x0 as i64 + dx, y0 as i64 + dy);
+        if xi >= 0 && yi >= 0 && (xi as usize) < w && (yi as usize) < h {
+            let l = line[[yi as usize, xi as usize]];
+            v += wt * (if logits { sigmoid(l) } else { l }) as f64;
+        }
+    }
+    v
+}
+
+/// The line map's highest value across a segment at `p` (unit normal `n`), over the offsets
+/// `-reach + j * step` for `j` in `0..=last`: `(j, value)`, the first one on ties.
+fn peak_across(
+    line: &ArrayView2<f32>,
+    p: glam::DVec2,
+    n: glam::DVec2,
+    reach: f64,
+    step: f64,
+    last: usize,
+    logits: bool,
+) -> (usize, f64) {
+    let (mut jm, mut vm) = (0, f64::NEG_INFINITY);
+    for j in 0..=last {
+        let v = bilinear(line, p + n * (-reach + j as f64 * step), logits);
+        if v > vm {
+            (jm, vm) = (j, v);
+        }
+    }
+    (jm, vm)
+}
+
+/// `seg` (map pixels) moved sideways onto the line map's ridge; see [`DecodeConfig::snap`].
+/// Unchanged when the segment is shorter than 4 map pixels, when fewer than 3 of its sample
+/// points see a ridge inside the reach (a maximum that is not at either end of the offsets), or
+/// when the fit would move an end by more than `reach`.
+pub(super) fn snap(seg: Segment, line: &ArrayView2<f32>, logits: bool, reach: f32) -> Segment {
+    let (a, b) = (seg.start.as_dvec2(), seg.end.as_dvec2());
+    let len = a.distance(b);
+    let reach = reach as f64;
+    let last = (2.0 * reach / SNAP_STEP + 1e-6).floor() as usize; // offsets 0..=last
+    if len < 4.0 || last < 2 {
+        return seg;
+    }
+    let u = (b - a) / len;
+    let n = glam::DVec2::new(-u.y, u.x);
+    let k = ((len / 2.0).floor() as usize).max(6);
+    let (t0, t1) = (SNAP_MARGIN * len, (1.0 - SNAP_MARGIN) * len);
+    // Weighted least squares of offset = c0 + c1 t: sums of w, w t, w t^2, w o, w t o (w = value^2).
+    let (mut sw, mut st, mut stt, mut so, mut sto, mut count) = (0.0, 0.0, 0.0, 0.0, 0.0, 0);
+    for i in 0..k {
+        let t = t0 + i as f64 * (t1 - t0) / (k - 1) as f64;
+        let p = a + u * t;
+        let (jm, vm) = peak_across(line, p, n, reach, SNAP_STEP, last, logits);
+        if jm == 0 || jm == last {
+            continue; // the map rises toward the edge of the reach: no ridge within it
+        }
+        // Sub-pixel peak: a parabola through the values one map pixel either side of it.
+        let om = -reach + jm as f64 * SNAP_STEP;
+        let c = p + n * om;
+        let (y0, y1, y2) = (bilinear(line, c - n, logits), vm, bilinear(line, c + n, logits));
+        let den = y0 - 2.0 * y1 + y2;
+        let frac = if den.abs() > 1e-12 { (0.5 * (y0 - y2) / den).clamp(-0.5, 0.5) } else { 0.0 };
+        let o = om + frac;
+        let wt = y1 * y1;
+        sw += wt;
+        st += wt * t;
+        stt += wt * t * t;
+        so += wt * o;
+        sto += wt * t * o;
+        count += 1;
+    }
+    let det = sw * stt - st * st;
+    if count < 3 || det.is_nan() || det <= 0.0 {
+        return seg;
+    }
+    let c1 = (sw * sto - st * so) / det;
+    let c0 = (so - c1 * st) / sw;
+    let (s0, s1) = (c0, c0 + c1 * len);
+    if s0.is_nan() || s1.is_nan() || s0.abs() > reach || s1.abs() > reach {
+        return seg;
+    }
+    let (p, q) = ((a + n * s0).as_vec2(), (b + n * s1).as_vec2());
+    Segment::new(p.x, p.y, q.x, q.y, seg.score)
+}
+
+/// How far across a segment [`extend`] looks for the ridge, and in what steps (map pixels).
+const EXTEND_REACH: f64 = 1.5;
+const EXTEND_STEP: f64 = 0.5;
+/// How far [`extend`] moves an end back from the last step on the ridge (map pixels).
+const EXTEND_BACKOFF: f64 = 1.5;
+
+/// Whether `q` (map pixels, inside the map) lies on a ridge of the line map running along the unit
+/// direction whose normal is `n`: the highest value across, within [`EXTEND_REACH`], exceeds `tau`
+/// and lies inside that range, not at its edge. The test of [`extend`] and [`trim`].
+fn on_ridge(line: &ArrayView2<f32>, q: glam::DVec2, n: glam::DVec2, tau: f32, logits: bool) -> bool {
+    let (h, w) = line.dim();
+    if !(q.x >= 0.0 && q.y >= 0.0 && q.x <= (w - 1) as f64 && q.y <= (h - 1) as f64) {
+        return false;
+    }
+    let last = (2.0 * EXTEND_REACH / EXTEND_STEP).round() as usize; // offsets 0..=last
+    let (jm, vm) = peak_across(line, q, n, EXTEND_REACH, EXTEND_STEP, last, logits);
+    vm > tau as f64 && jm > 0 && jm < last
+}
+
+/// `seg` (map pixels) with each end `e` moved to `f(e, outward, normal, length)`, `outward` the
+/// unit direction away from the other end and `normal` the segment's unit normal; unchanged when
+/// it is shorter than 4 map pixels. The frame of [`extend`] and [`trim`].
+fn move_ends(seg: Segment, f: impl Fn(glam::DVec2, glam::DVec2, glam::DVec2, f64) -> glam::DVec2) -> Segment {
+    let (a, b) = (seg.start.as_dvec2(), seg.end.as_dvec2());
+    let len = a.distance(b);
+    if len < 4.0 {
+        return seg;
+    }
+    let u = (b - a) / len;
+    let n = glam::DVec2::new(-u.y, u.x);
+    let (p, q) = (f(a, -u, n, len).as_vec2(), f(b, u, n, len).as_vec2());
+    Segment::new(p.x, p.y, q.x, q.y, seg.score)
+}
+
+/// `seg` (map pixels) with each end grown along the line map's ridge; see [`DecodeConfig::extend`].
+pub(super) fn extend(seg: Segment, line: &ArrayView2<f32>, logits: bool, tau: f32) -> Segment {
+    move_ends(seg, |e, out, n, _| {
+        let mut k = 0usize;
+        while on_ridge(line, e + out * (k + 1) as f64, n, tau, logits) {
+            k += 1;
+        }
+        e + out * (k as f64 - EXTEND_BACKOFF).max(0.0)
+    })
+}
+
+/// `seg` (map pixels) with each end that overshoots the line map's ridge pulled back onto it; see
+/// [`DecodeConfig::trim`].
+pub(super) fn trim(seg: Segment, line: &ArrayView2<f32>, logits: bool, tau: f32) -> Segment {
+    move_ends(seg, |e, out, n, len| {
+        let reach = (len / 3.0).floor() as usize;
+        let first = (0..=reach).find(|&k| on_ridge(line, e - out * k as f64, n, tau, logits));
+        first.map_or(e, |k| e - out * k.saturating_sub(1) as f64)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::decode::{DecodeConfig, Maps, decode};
+    use ndarray::{Array2, Array3};
+
+    #[test]
+    fn snap_moves_a_segment_sideways_onto_the_line_maps_ridge() {
+        let (h, w) = (64, 96);
+        // A ridge along y = 30.6 + 0.05 (x - 48); the decoded segment runs along y = 31.
+        let line = Array2::from_shape_fn((h, w), |(y, x)| {
+            let d = (y as f32 - (30.6 + 0.05 * (x as f32 - 48.0))) / 1.2;
+            (-0.5 * d * d).exp()
+        });
+        let mut root = Array2::<f32>::zeros((h, w));
+        root[[32, 48]] = 0.9;
+        let mut disp = Array3::<f32>::zeros((4, h, w));
+        for (c, v) in [-30.0, -1.0, 30.0, -1.0].into_iter().enumerate() {
+            disp[[c, 32, 48]] = v;
+        }
+        let maps = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
+        let at = |snap: f32| decode(&maps, &DecodeConfig { snap, ..DecodeConfig::tplsd() }).unwrap()[0].to_array();
+        assert_eq!(at(0.0), [18.0, 31.0, 78.0, 31.0]);
+        let [x1, y1, x2, y2] = at(3.0);
+        assert_eq!((x1, x2), (18.0, 78.0)); // across the segment only
+        assert!((y1 - 29.1).abs() < 0.05 && (y2 - 32.1).abs() < 0.05, "{y1} {y2}");
+        assert_eq!(at(1.0), at(0.0)); // the ridge is out of reach at the left end
+        let none = Maps::new(root.view(), disp.view(), None).unwrap();
+        let e = decode(&none, &DecodeConfig { snap: 3.0, ..DecodeConfig::tplsd() }).unwrap_err();
+        assert!(e.to_string().contains("needs a line map"), "{e}");
+    }
+
+    #[test]
+    fn extend_grows_a_segment_along_its_line_and_stops_short_of_a_corner() {
+        let (h, w) = (64, 96);
+        let mut line = Array2::<f32>::zeros((h, w));
+        for x in 10..81 {
+            line[[29, x]] = 0.6;
+            line[[30, x]] = 1.0;
+            line[[31, x]] = 0.6;
+        }
+        for y in 10..50 {
+            line[[y, 79]] = 0.6;
+            line[[y, 80]] = 1.0;
+            line[[y, 81]] = 0.6;
+        }
+        let mut root = Array2::<f32>::zeros((h, w));
+        root[[30, 40]] = 0.9;
+        let mut disp = Array3::<f32>::zeros((4, h, w));
+        disp[[0, 30, 40]] = -10.0;
+        disp[[2, 30, 40]] = 10.0;
+        let maps = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
+        let at = |extend: f32| decode(&maps, &DecodeConfig { extend, ..DecodeConfig::tplsd() }).unwrap()[0].to_array();
+        assert_eq!(at(0.0), [30.0, 30.0, 50.0, 30.0]);
+        // to the line's end at x = 10, and to x = 78 before the crossing ridge, each less 1.5
+        assert_eq!(at(0.5), [11.5, 30.0, 76.5, 30.0]);
+        assert_eq!(at(1.0), at(0.0));
+    }
+
+    #[test]
+    fn trim_pulls_back_ends_past_the_line_within_a_third_of_the_length() {
+        let (h, w) = (64, 96);
+        // A ridge along y = 30 over x = from..=to; the decoded segment runs from x = 10 to 70.
+        let maps_at = |from: usize, to: usize| {
+            let mut line = Array2::<f32>::zeros((h, w));
+            for x in from..=to {
+                line[[29, x]] = 0.6;
+                line[[30, x]] = 1.0;
+                line[[31, x]] = 0.6;
+            }
+            line
+        };
+        let mut root = Array2::<f32>::zeros((h, w));
+        root[[30, 40]] = 0.9;
+        let mut disp = Array3::<f32>::zeros((4, h, w));
+        disp[[0, 30, 40]] = -30.0;
+        disp[[2, 30, 40]] = 30.0;
+        let at = |line: &Array2<f32>, trim: f32| {
+            let maps = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
+            decode(&maps, &DecodeConfig { trim, ..DecodeConfig::tplsd() }).unwrap()[0].to_array()
+        };
+        let line = maps_at(20, 60);
+        assert_eq!(at(&line, 0.0), [10.0, 30.0, 70.0, 30.0]);
+        // to one map pixel short of where the ridge starts and ends
+        assert_eq!(at(&line, 0.5), [19.0, 30.0, 61.0, 30.0]);
+        assert_eq!(at(&line, 1.0), at(&line, 0.0)); // no point passes the threshold
+        // The ridge starts 25 px in from the left end: more than a third of 60 px.
+        assert_eq!(at(&maps_at(35, 60), 0.5), [10.0, 30.0, 61.0, 30.0]);
+        // Ends on the ridge stay.
+        assert_eq!(at(&maps_at(0, 90), 0.5), [10.0, 30.0, 70.0, 30.0]);
+    }
+}
