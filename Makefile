@@ -12,10 +12,10 @@ export TPLSD_SHARED := $(SHARED)
 install:
 	$(PIP) install -q .
 
-# torch (CPU use of the PyPI wheel) backs the reference checks and the training package.
-install-test: install
-	$(PIP) install -q "pytest>=7" "hypothesis>=6" "matplotlib>=3.5" scipy pyedgeeval line-seg-eval \
-		opencv-python-headless "dask[distributed]" torch torchvision onnx onnxscript tensorboard
+# The package with its own extras: `test` (pytest, the reference packages) and `train` (torch,
+# whose CPU use of the PyPI wheel backs the reference checks and the training package). One build.
+install-test:
+	$(PIP) install -q ".[test,train]"
 
 demo: install
 	tplsd detect examples/room.png --draw out/ --json out/room.json
@@ -23,6 +23,7 @@ demo: install
 lint:
 	cargo fmt --all --check
 	cargo clippy --workspace --all-targets -- -D warnings
+	$(PYTHON) -m ruff check python tests tools benches examples
 
 # The README's Rust blocks as a crate of their own (a user's view: tplsd-core its only dependency).
 test-readme:

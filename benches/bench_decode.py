@@ -81,17 +81,18 @@ def main():
         torch = None
         print("torch is not installed: the PyTorch reference is skipped (pip install torch)")
 
-    print(f"{'map':>5} {'tplsd ms':>9} {'torch ms':>9} {'numpy ms':>9} {'x torch':>8} {'x numpy':>8}   (median of {args.repeat}, 1 thread)")
+    print(f"{'map':>5} {'tplsd ms':>9} {'torch ms':>9} {'numpy ms':>9} {'x torch':>8} {'x numpy':>8}   "
+          f"(median of {args.repeat}, 1 thread)")
     for n in args.sizes:
         root, line, disp = maps(n, n)
-        _, ours = best_of(lambda: tplsd.decode(root, disp, line), args.repeat)
-        _, npy = best_of(lambda: numpy_decode(root, line, disp), max(args.repeat // 5, 3))
+        _, ours = best_of(lambda root=root, disp=disp, line=line: tplsd.decode(root, disp, line), args.repeat)
+        _, npy = best_of(lambda root=root, disp=disp, line=line: numpy_decode(root, line, disp), max(args.repeat // 5, 3))
         ref, _ = numpy_decode(root, line, disp)
         got, _ = tplsd.decode(root, disp, line, clip=False, canonical_order=False)
         assert np.allclose(ref, got), "tplsd and numpy disagree"
         if torch is not None:
             tr, tl, td = map(torch.from_numpy, (root, line, disp))
-            _, tor = best_of(lambda: torch_decode(torch, F, tr, tl, td), args.repeat)
+            _, tor = best_of(lambda tr=tr, tl=tl, td=td: torch_decode(torch, F, tr, tl, td), args.repeat)
             print(f"{n:>5} {ours * 1e3:9.3f} {tor * 1e3:9.3f} {npy * 1e3:9.3f} {tor / ours:8.1f} {npy / ours:8.1f}")
         else:
             print(f"{n:>5} {ours * 1e3:9.3f} {'-':>9} {npy * 1e3:9.3f} {'-':>8} {npy / ours:8.1f}")

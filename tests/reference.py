@@ -96,7 +96,9 @@ def snap(seg, line, reach, step=0.25, margin=0.15):
         y0, y1, y2 = bilinear(line, *(c - n)), v[jm], bilinear(line, *(c + n))
         den = y0 - 2 * y1 + y2
         frac = min(max(0.5 * (y0 - y2) / den, -0.5), 0.5) if abs(den) > 1e-12 else 0.0
-        ts.append(t); offs.append(om + frac); ws.append(y1 * y1)
+        ts.append(t)
+        offs.append(om + frac)
+        ws.append(y1 * y1)
     if len(ts) < 3:
         return seg
     t, o, w = map(np.array, (ts, offs, ws))

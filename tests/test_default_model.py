@@ -52,7 +52,7 @@ def test_cli_detect_without_model(tmp_path, capsys):
 
 def test_default_model_beats_lsd_and_the_previous_default_on_real_images(shared):
     """The 49 real Wireframe images (never seen in training), run and evaluated as
-    benches/compare_models.py does: the default model must beat OpenCV's LSD on sAP10, LAP and FH
+    tools/compare_models.py does: the default model must beat OpenCV's LSD on sAP10, LAP and FH
     (run beside it) and the previous default model (its measured numbers), and stay near its own
     measured level (MODEL_CARD.md)."""
     import importlib.util
@@ -61,7 +61,7 @@ def test_default_model_beats_lsd_and_the_previous_default_on_real_images(shared)
 
     from tplsd.io import load_ground_truth
 
-    bench = Path(__file__).resolve().parent.parent / "benches" / "compare_models.py"
+    bench = Path(__file__).resolve().parent.parent / "tools" / "compare_models.py"
     spec = importlib.util.spec_from_file_location("compare_models", bench)
     cm = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(cm)

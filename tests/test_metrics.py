@@ -211,7 +211,8 @@ def test_questionable_input_is_counted_not_dropped_silently():
     with pytest.warns(UserWarning, match="1 of 3 prediction records match no ground-truth filename"):
         r = M.evaluate(p, g)
     w = r["warnings"]
-    assert (w["zero_length_gt"], w["zero_length_pred"], w["outside_image"], w["score_out_of_range"], w["images_without_gt"]) == (1, 1, 1, 1, 1)
+    keys = ("zero_length_gt", "zero_length_pred", "outside_image", "score_out_of_range", "images_without_gt")
+    assert tuple(w[k] for k in keys) == (1, 1, 1, 1, 1)
     assert r["unmatched"] == {"pred_without_gt": ["zzz.png"], "gt_without_pred": ["c.png"]}
     assert r["counts"]["gt"] == 3  # the zero-length GT is kept (as the references do), c.png's counts as missed
     assert r["counts"]["pred"] == 4
@@ -225,7 +226,8 @@ def test_readers(tmp_path):
     (tmp_path / "gt.json").write_text(json.dumps(gt))
     assert load_ground_truth(tmp_path / "gt.json")[0]["lines"] == gt[0]["lines"]
     # HAWP train layout: junctions + edges.
-    hawp = [{"filename": "x.png", "width": 10, "height": 10, "junctions": [[0, 0], [5, 5], [9, 1]], "edges_positive": [[0, 1], [1, 2]]}]
+    hawp = [{"filename": "x.png", "width": 10, "height": 10, "junctions": [[0, 0], [5, 5], [9, 1]],
+             "edges_positive": [[0, 1], [1, 2]]}]
     (tmp_path / "hawp.json").write_text(json.dumps(hawp))
     np.testing.assert_array_equal(load_ground_truth(tmp_path / "hawp.json")[0]["lines"], [[0, 0, 5, 5], [5, 5, 9, 1]])
     # L-CNN npz: (y, x) in the 128 frame, cyclic padding.
@@ -271,7 +273,8 @@ def test_cli_eval_on_real_model_output(wireframe, mlsd_dir, tmp_path, capsys):
     assert cli(["detect", str(wireframe / "images"), "--model", str(mlsd_dir / "mlsd_tiny_512_maps.onnx"), "--spec", "mlsd",
                 "--threshold", "0.01", "--min-length", "10", "--json", str(pred)]) == 0
     report, plot = tmp_path / "report.json", tmp_path / "pr.png"
-    assert cli(["eval", "--gt", str(wireframe / "test49.json"), "--pred", str(pred), "--json", str(report), "--plot", str(plot)]) == 0
+    args = ["eval", "--gt", str(wireframe / "test49.json"), "--pred", str(pred), "--json", str(report), "--plot", str(plot)]
+    assert cli(args) == 0
     out = capsys.readouterr().out
     assert "sAP10" in out and "FH" in out
     r = json.loads(report.read_text())

@@ -74,7 +74,8 @@ def test_ablations_build_and_run(ablation):
 def test_losses():
     t = tplsd.encode(np.array([[10, 10, 40, 20]], np.float32), (64, 64), (64, 64))
     tg = {k: torch.from_numpy(t[k])[None] for k in ("root", "disp", "disp_mask", "line")}
-    perfect = {"root": tg["root"][:, None].clamp(1e-4, 1 - 1e-4), "disp": tg["disp"].clone(), "line": tg["line"][:, None].clamp(1e-4, 1 - 1e-4)}
+    perfect = {"root": tg["root"][:, None].clamp(1e-4, 1 - 1e-4), "disp": tg["disp"].clone(),
+               "line": tg["line"][:, None].clamp(1e-4, 1 - 1e-4)}
     assert float(displacement_loss(perfect["disp"], tg["disp"], tg["disp_mask"])) == 0.0
     # Outside the 5x5 windows displacements are free.
     off = perfect["disp"].clone()

@@ -1,4 +1,4 @@
-"""benches/validate_models.py, the script that compares models and decoder options on the synthetic
+"""tools/validate_models.py, the script that compares models and decoder options on the synthetic
 validation scenes (MODEL_CARD.md), on two scenes."""
 
 import json
@@ -10,7 +10,7 @@ import pytest
 
 import tplsd
 
-SCRIPT = Path(__file__).resolve().parent.parent / "benches" / "validate_models.py"
+SCRIPT = Path(__file__).resolve().parent.parent / "tools" / "validate_models.py"
 
 
 def run(*args):

@@ -143,7 +143,8 @@ def _as_array(image: Any) -> np.ndarray:
                 image = image.convert("RGBA" if "A" in mode or "transparency" in image.info else "RGB")
             a = np.asarray(image)
     else:
-        raise _core.InvalidValueError(f"cannot read an image from {type(image).__name__}; give a path, a numpy array or a PIL image")
+        raise _core.InvalidValueError(f"cannot read an image from {type(image).__name__}; "
+                                      "give a path, a numpy array or a PIL image")
     if a.dtype.byteorder not in ("=", "|") and a.dtype.byteorder != ("<" if np.little_endian else ">"):
         a = a.astype(a.dtype.newbyteorder("="))
     if a.dtype == np.float64 or a.dtype == np.float16:

@@ -163,7 +163,8 @@ def _hsv(h, s, v):
 def _clip_poly_2d(poly, real, x0, y0, x1, y1):
     """Sutherland-Hodgman against a rectangle; edges made by the clip are not true edges."""
     for axis, bound, keep_greater in ((0, x0, True), (0, x1, False), (1, y0, True), (1, y1, False)):
-        poly, real = _clip_halfplane(poly, real, lambda p: (p[:, axis] - bound) * (1 if keep_greater else -1))
+        side = 1 if keep_greater else -1
+        poly, real = _clip_halfplane(poly, real, lambda p, axis=axis, bound=bound, side=side: (p[:, axis] - bound) * side)
         if len(poly) == 0:
             break
     return poly, real
@@ -301,14 +302,15 @@ def _room(cv: _Canvas, corridor: bool) -> None:
                      _shade(_paint(rng), np.array([0, -1.0, 0]), light))
     _add3(cv, cam, _quad((-wl, -ceil, -back), (wl + wr, 0, 0), (0, 0, depth + back)),
           _shade(_paint(rng, base=np.full(3, rng.uniform(0.6, 0.95))), np.array([0, 1.0, 0]), light))
-    for name, (corners, normal) in walls.items():
+    for corners, normal in walls.values():
         p = wall if rng.random() < 0.7 else _paint(rng)
         _add3(cv, cam, corners, _shade(_Paint(**{**p.__dict__}), normal, light))
     if rng.random() < 0.5:  # skirting board along the side walls
         hb = rng.uniform(0.05, 0.15)
         sk = _paint(rng)
         for x, n in ((-wl + 0.005, 1.0), (wr - 0.005, -1.0)):
-            _add3(cv, cam, _quad((x, floor - hb, -back), (0, 0, depth + back), (0, hb, 0)), _shade(_Paint(**{**sk.__dict__}), np.array([n, 0, 0]), light))
+            _add3(cv, cam, _quad((x, floor - hb, -back), (0, 0, depth + back), (0, hb, 0)),
+                  _shade(_Paint(**{**sk.__dict__}), np.array([n, 0, 0]), light))
     if rng.random() < 0.5:  # ceiling lights
         for _ in range(rng.integers(1, 4)):
             x, z = rng.uniform(-wl + 0.3, wr - 0.6), rng.uniform(0.5, depth - 0.6)
@@ -760,7 +762,10 @@ def _snap(seg, e, p0, u, t0, t1, length, tol=1.5):
     return nearest(t0), nearest(t1)
 
 
-def _join_collinear(lines, angle_tol=math.radians(2.0), dist_tol=1.0, gap=1.0):
+_TWO_DEGREES = math.radians(2.0)
+
+
+def _join_collinear(lines, angle_tol=_TWO_DEGREES, dist_tol=1.0, gap=1.0):
     """Join collinear segments that overlap or meet end to end (within ``gap``), longest first,
     until nothing changes: edges shared by two surfaces were found twice, and an edge whose
     neighbouring surface changes along it was found in pieces. ``gap=-1`` joins only segments

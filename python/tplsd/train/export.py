@@ -116,7 +116,8 @@ def load_onnx_weights(model, path: os.PathLike) -> List[str]:
         elif key.endswith("num_batches_tracked") and key not in new:
             new[key] = value
     missing = [k for k in own if k not in new]
-    wrong = [f"{k} {tuple(new[k].shape)} (model: {tuple(v.shape)})" for k, v in own.items() if k in new and new[k].shape != v.shape]
+    wrong = [f"{k} {tuple(new[k].shape)} (model: {tuple(v.shape)})" for k, v in own.items()
+             if k in new and new[k].shape != v.shape]
     if missing or wrong:
         raise ValueError(f"{path} does not fit the configured model: "
                          + "; ".join(filter(None, [missing and f"no weights for {', '.join(missing[:8])}"

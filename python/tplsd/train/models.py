@@ -15,7 +15,9 @@ Variants (:func:`create_model`): ``res34`` (heads at full resolution), ``lite`` 
 blocks, heads at half resolution, root and line maps upsampled, displacements by a stride-2
 transposed conv), ``hg`` (two-stack hourglass with 128 features and depth 4 at 512 input; heads
 and outputs at 1/4 resolution; one supervised output, no intermediate supervision), and ``tiny``,
-a compact network of our own for CPUs (narrow ResNet18-style encoder, ``lite`` heads). Ablation switches: ``lsb``, ``fam``, ``mcm`` (the paper's Table 2 rows);
+a compact network of our own for CPUs (narrow ResNet18-style encoder, ``lite`` heads), and
+``mobile`` (M-LSD tiny's real-image-trained MobileNetV2 encoder, a U-Net decoder, TP-LSD's heads;
+the default model). Ablation switches: ``lsb``, ``fam``, ``mcm`` (the paper's Table 2 rows);
 PFM's alpha is a decoding setting.
 
 Outputs: ``{"root": (B, 1, h, w) in (0, 1), "disp": (B, 4, h, w) in output-map pixels,

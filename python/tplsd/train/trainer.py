@@ -385,7 +385,8 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
     if batches == 0:
         raise ValueError(f"{len(train_set)} training images cannot fill one batch of {bs} on each of {world} process(es)")
     log = _Log(out, main)
-    log.write(step, "start", {"world_size": world, "device": str(device), "parameters": sum(p.numel() for p in model.parameters())})
+    log.write(step, "start", {"world_size": world, "device": str(device),
+                              "parameters": sum(p.numel() for p in model.parameters())})
     w = cfg["loss"]
     metrics: Dict[str, Any] = {}
 

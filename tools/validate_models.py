@@ -1,7 +1,7 @@
 """Compare models (or decoder settings) on the synthetic validation scenes, as the default model's
 stages and decoding were chosen (MODEL_CARD.md), without touching any real image.
 
-    python benches/validate_models.py MODEL.onnx [MODEL2.onnx ...] [--count 64] [--out out/validate]
+    python tools/validate_models.py MODEL.onnx [MODEL2.onnx ...] [--count 64] [--out out/validate]
         [--photos runs/default/labels-val.json --photos-images ../shared/data/photos] [--option KEY=VALUE]
 
 Each model runs through :class:`tplsd.Detector` at its own input size on the validation scenes
@@ -67,7 +67,7 @@ def parse_option(text: str):
     try:
         return key, float(value)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--option {text!r}: {value!r} is not a number, an integer or true/false")
+        raise argparse.ArgumentTypeError(f"--option {text!r}: {value!r} is not a number, an integer or true/false") from None
 
 
 def main():
@@ -99,7 +99,7 @@ def main():
         try:
             detectors[path] = tplsd.Detector(path, **dict(args.option))
         except tplsd.TplsdError as e:
-            raise SystemExit(f"error: {path}: {e}")
+            raise SystemExit(f"error: {path}: {e}") from None
     for path, det in detectors.items():
         decodings = {"spec": {}, "raw": RAW}
         for (set_name, (images, gts)) in sets.items():

@@ -1,7 +1,7 @@
 """Compare tplsd's default model with OpenCV's LSD and the pretrained M-LSD tiny, with tplsd's own
 evaluator, on the 49 real Wireframe test images and on a held-out synthetic set.
 
-    python benches/compare_models.py [--shared ../shared] [--model MODEL.onnx] [--previous OLD.onnx]
+    python tools/compare_models.py [--shared ../shared] [--model MODEL.onnx] [--previous OLD.onnx]
                                      [--out out/compare]
 
 Per method and data set: sAP5/10/15, LAP, FH and APH, the average number of segments, and CPU
@@ -166,7 +166,7 @@ def main():
 
         from tplsd.plot import plot_reports
 
-        for (data, reps), slug in zip(reports.items(), ("real", "synthetic")):
+        for reps, slug in zip(reports.values(), ("real", "synthetic")):
             plt.close(plot_reports(reps, out / f"pr_{slug}.png"))
         print(f"wrote {out / 'pr_real.png'} and {out / 'pr_synthetic.png'}")
     except ImportError as e:
