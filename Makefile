@@ -23,6 +23,9 @@ demo: install
 lint:
 	cargo fmt --all --check
 	cargo clippy --workspace --all-targets -- -D warnings
+	# without the `infer` feature: decoding, encoding and the metrics build, and link neither ort nor image
+	cargo clippy -p tplsd-core --no-default-features --all-targets -- -D warnings
+	! cargo tree -p tplsd-core --no-default-features -e normal --prefix none | grep -E "^(ort|image) "
 	$(PYTHON) -m ruff check python tests tools benches examples
 
 # The README's Rust blocks as a crate of their own (a user's view: tplsd-core its only dependency).

@@ -1,6 +1,7 @@
 """User errors end in a TplsdError (or exit status 2 with a one-line message), never in an abort,
 a traceback, lost work or a quietly wrong answer. Each case is one that broke before."""
 
+import json
 import multiprocessing as mp
 import pickle
 import struct
@@ -255,3 +256,26 @@ def test_cargo_fuzz_findings_stay_fixed():
     with pytest.raises(tplsd.InvalidValueError, match="big.png: image size"):
         M.evaluate(p, g)
     assert M.evaluate(p, g, metrics=("sap",))["sAP10"] == 100.0  # sAP needs no raster
+
+
+def test_a_model_that_fails_while_it_runs_is_an_inference_error(tmp_path):
+    """Loading worked, the run failed: InferenceError, not RuntimeLoadError."""
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper
+
+    shape = helper.make_tensor("shape", TensorProto.INT64, [2], [7, -1])  # 3 * 32 * 32 is not a multiple of 7
+    graph = helper.make_graph(
+        [helper.make_node("Reshape", ["image", "shape"], ["bad"]),
+         helper.make_node("Identity", ["bad"], ["root"]), helper.make_node("Identity", ["bad"], ["disp"])],
+        "fails", [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, "h", "w"])],
+        [helper.make_tensor_value_info("root", TensorProto.FLOAT, None),
+         helper.make_tensor_value_info("disp", TensorProto.FLOAT, None)], [shape])
+    model = tmp_path / "fails.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 19)]), model)
+    spec = json.loads(tplsd._core.spec_json("tplsd"))
+    spec.update(input_name="image", input_size=[32, 32], root_output="root", disp_output="disp", line_output=None)
+    (tmp_path / "spec.json").write_text(json.dumps(spec))
+    det = tplsd.Detector(model, spec=str(tmp_path / "spec.json"))
+    with pytest.raises(tplsd.InferenceError, match="inference failed: image: .*Reshape|inference failed: image: .*reshape"):
+        det(np.zeros((32, 32, 3), np.uint8))
+    assert not issubclass(tplsd.InferenceError, tplsd.RuntimeLoadError)

@@ -11,6 +11,7 @@
 from ._core import (
     FormatError,
     ImageError,
+    InferenceError,
     InvalidValueError,
     ModelError,
     NonFiniteError,
@@ -31,6 +32,7 @@ __all__ = [
     "Detector",
     "FormatError",
     "ImageError",
+    "InferenceError",
     "InvalidValueError",
     "ModelError",
     "NonFiniteError",

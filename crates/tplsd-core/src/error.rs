@@ -39,9 +39,12 @@ pub enum Error {
         /// What is wrong, naming the entry.
         message: String,
     },
-    /// The ONNX Runtime library could not be found or loaded, or a model could not be run.
+    /// The ONNX Runtime library could not be found or loaded, or a session could not be made.
     #[error("onnx runtime: {0}")]
     Runtime(String),
+    /// A model failed while it ran (ONNX Runtime's message).
+    #[error("inference failed: {0}")]
+    Inference(String),
     /// A model's inputs or outputs do not match its [`ModelSpec`](crate::infer::ModelSpec).
     #[error("model does not match its spec: {0}")]
     Model(String),
@@ -50,6 +53,8 @@ pub enum Error {
 /// `Result` with [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
+// The readers that use these live in `infer` (image files) and `metrics`.
+#[cfg_attr(not(feature = "infer"), allow(dead_code))]
 impl Error {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io { path: path.into(), source }
@@ -66,6 +71,7 @@ impl Error {
             Error::InvalidValue(m) => Error::InvalidValue(lead(m)),
             Error::NonFinite(m) => Error::NonFinite(lead(m)),
             Error::Runtime(m) => Error::Runtime(lead(m)),
+            Error::Inference(m) => Error::Inference(lead(m)),
             Error::Model(m) => Error::Model(lead(m)),
             Error::Image { path, message } => Error::Image { path, message: lead(message) },
             Error::Format { path, message } => Error::Format { path, message: lead(message) },
@@ -75,6 +81,7 @@ impl Error {
     }
 }
 
+#[cfg(feature = "infer")]
 impl From<ort::Error> for Error {
     fn from(e: ort::Error) -> Self {
         Error::Runtime(e.to_string())

@@ -1,6 +1,8 @@
 //! The pretrained M-LSD tiny model through our Detector and decoder, checked against the same model
 //! with M-LSD's own decoding baked into its graph (`*_decoded.onnx`), on all 49 Wireframe images.
 
+#![cfg(feature = "infer")]
+
 mod common;
 
 use tplsd_core::infer::{Detector, ModelSpec, open_image};

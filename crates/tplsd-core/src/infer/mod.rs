@@ -322,9 +322,11 @@ impl Detector {
             )));
         }
         let tensor = preprocess::to_tensor(image, &self.spec, self.input_size);
-        let input = Tensor::from_array(tensor)?;
-        let mut session = self.session.lock().map_err(|_| Error::Runtime("a previous run panicked".into()))?;
-        let outputs = session.run(ort::inputs![self.input_name.as_str() => input])?;
+        // A run that fails is an inference error, not a failure to load the runtime.
+        let failed = |e: ort::Error| Error::Inference(format!("{}: {e}", self.input_name));
+        let input = Tensor::from_array(tensor).map_err(failed)?;
+        let mut session = self.session.lock().map_err(|_| Error::Inference("a previous run panicked".into()))?;
+        let outputs = session.run(ort::inputs![self.input_name.as_str() => input]).map_err(failed)?;
         let mut out = Outputs::new();
         for (name, value) in outputs.iter() {
             // Integer outputs (peak indices of graphs with decoding baked in) are exact in f32 below 2^24.

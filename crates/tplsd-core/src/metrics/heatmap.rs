@@ -310,7 +310,7 @@ impl Matching {
 }
 
 /// The largest image FH rasterises (width x height), as for decoding an image file
-/// ([`crate::infer::DEFAULT_MAX_IMAGE_PIXELS`]): the rasters take about 9 bytes a pixel.
+/// (`infer::DEFAULT_MAX_IMAGE_PIXELS`): the rasters take about 9 bytes a pixel.
 pub const MAX_PIXELS: f64 = 178_956_970.0;
 
 /// One image's matched and drawn pixel counts at every threshold.

@@ -19,6 +19,7 @@ pub fn shared() -> Option<PathBuf> {
 }
 
 /// Loads ONNX Runtime from `ORT_DYLIB_PATH`, else from the `onnxruntime` Python package.
+#[cfg(feature = "infer")]
 pub fn init_ort() -> bool {
     let path = std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from).or_else(|| {
         let out = std::process::Command::new("python3")
