@@ -27,6 +27,8 @@ lint:
 	cargo clippy -p tplsd-core --no-default-features --all-targets -- -D warnings
 	! cargo tree -p tplsd-core --no-default-features -e normal --prefix none | grep -E "^(ort|image) "
 	$(PYTHON) -m ruff check python tests tools benches examples
+	$(PYTHON) -m mypy
+	$(PYTHON) -m mypy.stubtest tplsd._core
 
 # The README's Rust blocks as a crate of their own (a user's view: tplsd-core its only dependency).
 test-readme:

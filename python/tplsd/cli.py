@@ -7,7 +7,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 
@@ -114,7 +114,7 @@ def _name_clash(images: Sequence[Path], args: argparse.Namespace) -> Optional[st
     if args.json:
         keys.append((lambda p: p.name, f"filename in {args.json}"))
     for key, what in keys:
-        seen = {}
+        seen: Dict[str, Path] = {}
         for p in images:
             k = key(p)
             if k in seen:

@@ -8,7 +8,7 @@ column ``c`` has map coordinate ``(c, r)``, and image coordinates are map coordi
 from __future__ import annotations
 
 import sys
-from typing import TYPE_CHECKING, Optional, Sequence, Tuple, TypedDict, Union
+from typing import TYPE_CHECKING, Any, Dict, Mapping, Optional, Sequence, Tuple, TypedDict, Union, cast
 
 import numpy as np
 
@@ -85,7 +85,7 @@ def decoder_options(spec: str = "tplsd") -> DecodeOptions:
     >>> tplsd.decoder_options("mlsd")["top_k"], tplsd.decoder_options()["nms_kernel"]
     (200, 5)
     """
-    return _core.decoder_options(spec)
+    return cast(DecodeOptions, _core.decoder_options(spec))
 
 
 def _f32(a: np.ndarray, name: str) -> np.ndarray:
@@ -97,7 +97,7 @@ def _f32(a: np.ndarray, name: str) -> np.ndarray:
     return a
 
 
-def _options(options: dict) -> dict:
+def _options(options: Mapping[str, Any]) -> Dict[str, Any]:
     return {k: v for k, v in options.items() if v is not None}
 
 

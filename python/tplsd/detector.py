@@ -21,7 +21,11 @@ if TYPE_CHECKING:
 
     from .decoding import DecodeOptions
 
-ImageLike = Union[str, os.PathLike, np.ndarray, Any]  # Any: a PIL image
+if TYPE_CHECKING:
+    from PIL.Image import Image as PILImage
+
+# What detect() reads: an image file's path, a numpy array or a PIL image.
+ImageLike = Union[str, "os.PathLike[str]", np.ndarray, "PILImage"]
 
 
 @dataclass
@@ -71,9 +75,9 @@ class Detection:
         return (self.width, self.height, self.filename) == (other.width, other.height, other.filename) \
             and np.array_equal(self.lines, other.lines) and np.array_equal(self.scores, other.scores)
 
-    __hash__ = None  # mutable arrays inside
+    __hash__ = None  # type: ignore[assignment]  # mutable arrays inside: unhashable, as a list
 
-    def draw(self, image: ImageLike = None, width: int = 2, color=(255, 64, 0)):
+    def draw(self, image: Optional[ImageLike] = None, width: int = 2, color=(255, 64, 0)):
         """An overlay of the segments on ``image`` (default: the detected image) as a PIL image."""
         from PIL import ImageDraw
 
@@ -228,13 +232,13 @@ class Detector:
 
     def preprocess(self, image: ImageLike) -> np.ndarray:
         """The input tensor the model gets for ``image`` (Rust preprocessing per the spec)."""
-        if _is_path(image):  # the same decoder as detect()
+        if isinstance(image, (str, os.PathLike)):  # the same decoder as detect()
             return self._det.preprocess_path(os.fspath(image))
         return self._det.preprocess_array(_as_array(image))
 
     def run(self, image: ImageLike) -> Dict[str, np.ndarray]:
         """The model's raw outputs for one image, by output name (after Rust preprocessing)."""
-        if _is_path(image):
+        if isinstance(image, (str, os.PathLike)):
             return self._det.run_path(os.fspath(image))
         return self._det.run_array(_as_array(image))
 

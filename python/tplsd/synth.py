@@ -36,7 +36,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFilter, ImageFont
@@ -78,8 +78,8 @@ class _Canvas:
     w: int
     h: int
     rng: np.random.Generator
-    polys: List[np.ndarray] = field(default_factory=list)  # (K, 2) in image pixels
-    real: List[np.ndarray] = field(default_factory=list)  # (K,) edge i -> i+1 is a true edge
+    polys: List[Optional[np.ndarray]] = field(default_factory=list)  # (K, 2) in image pixels; None: a stroke
+    real: List[Optional[np.ndarray]] = field(default_factory=list)  # (K,) edge i -> i+1 is a true edge
     paints: List[_Paint] = field(default_factory=list)
     strokes: List[Tuple[np.ndarray, float, int]] = field(default_factory=list)  # centre line, width, id
     distractors: List[tuple] = field(default_factory=list)
@@ -103,14 +103,17 @@ class _Canvas:
         self.strokes.append((np.array([p0, p1], np.float64), width, len(self.polys)))
 
 
-def render(seed: int, size=320, kind: Optional[str] = None, *, min_contrast: float = 0.06,
+def render(seed: int, size: Union[int, Tuple[int, int]] = 320, kind: Optional[str] = None, *, min_contrast: float = 0.06,
            min_length: float = 5.0, split_t_junctions: bool = False) -> Scene:
     """Render scene number ``seed`` at ``size`` (an int or ``(width, height)``); ``kind`` is one of
     :data:`KINDS` (default: drawn from :data:`KIND_WEIGHTS`). The same arguments always give the
     same scene. ``split_t_junctions`` gives the generator's first ground truth, on which stages 1
     to 4 of the default model trained: segments split where another segment ends on them, and
     collinear pieces joined only where they overlap."""
-    w, h = (size, size) if np.isscalar(size) else (int(size[0]), int(size[1]))
+    if isinstance(size, (int, float, np.number)):
+        w = h = int(size)
+    else:
+        w, h = int(size[0]), int(size[1])
     if w < 16 or h < 16:
         raise ValueError(f"synthetic scenes need at least 16x16 pixels, got {w}x{h}")
     rng = np.random.default_rng([int(seed), 0x7E5D])
@@ -664,7 +667,7 @@ def _camera(rng, img):
 def _ground_truth(cv: _Canvas, ids, means, min_contrast, min_length, split_t_junctions=False):
     edges, owners, is_stroke = [], [], []
     for i, (poly, real) in enumerate(zip(cv.polys, cv.real)):
-        if poly is None:
+        if poly is None or real is None:  # a stroke
             continue
         for k in np.flatnonzero(real):
             edges.append((poly[k], poly[(k + 1) % len(poly)]))

@@ -20,7 +20,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -120,7 +120,7 @@ def affine(image: np.ndarray, lines: np.ndarray, angle: float, zoom: float, rng,
     # PIL samples output pixel (i, j) at its centre (i + 0.5, j + 0.5) and reads the input at
     # a @ q + b, both in corner-based coordinates: tplsd's convention (tplsd.lines).
     coeffs = (a[0, 0], a[0, 1], b[0], a[1, 0], a[1, 1], b[1])
-    img = Image.fromarray(image).transform((w, h), Image.AFFINE, coeffs, resample=Image.BILINEAR)
+    img = Image.fromarray(image).transform((w, h), Image.Transform.AFFINE, coeffs, resample=Image.Resampling.BILINEAR)
     inv = np.linalg.inv(a)  # q = inv @ (p - b)
     p = lines.reshape(-1, 2) - b
     q = (p @ inv.T).reshape(-1, 4)
@@ -152,7 +152,7 @@ def make_sample(image: np.ndarray, lines: np.ndarray, input_size: int, map_size:
         x = np.ascontiguousarray(x[:, y0:y0 + c, x0:x0 + c])
         lines = clip_lines(lines - np.array([x0, y0, x0, y0], np.float32), c, c, min_length)
         s, m = c, mc
-    t = encode(lines, (s, s), (m, m), **(targets or {}))
+    t = encode(lines, (s, s), (m, m), **(targets or {}))  # type: ignore[arg-type]  # each its own type
     return {"image": x, "root": t["root"], "disp": t["disp"], "disp_mask": t["disp_mask"], "line": t["line"],
             "lines": lines}
 
@@ -169,6 +169,9 @@ class _Samples(torch.utils.data.Dataset):
 
     augment: Optional[Augment] = None
     spec: str = "tplsd"
+    input_size: int
+    map_size: int
+    targets: Optional[Dict[str, float]]
 
     def sample(self, image: np.ndarray, lines: np.ndarray, rng: np.random.Generator) -> Dict[str, np.ndarray]:
         crop, min_length = 0, 4.0
@@ -243,8 +246,9 @@ class LineDataset(_Samples):
         self.input_size, self.augment, self.seed, self.epoch = int(input_size), augment, int(seed), 0
         self.map_size = self.input_size // int(map_stride)
         self.targets = dict(targets or {})
-        self.paths = [self._find(r["filename"]) for r in self.records]
-        missing = [r["filename"] for r, p in zip(self.records, self.paths) if p is None]
+        found = [self._find(r["filename"]) for r in self.records]
+        missing = [r["filename"] for r, p in zip(self.records, found) if p is None]
+        self.paths = [p for p in found if p is not None]
         if missing:
             raise _core.TplsdIOError(f"{path}: {len(missing)} image(s) not found under "
                                      f"{', '.join(map(str, self.roots))}, e.g. {missing[0]!r}")
@@ -293,7 +297,7 @@ class MixDataset(torch.utils.data.Dataset):
     stream ``(seed, e, i)``, so an epoch is the same after a resume; a :class:`SynthDataset` source
     gives its own item ``i`` (new scenes every epoch). Each source keeps its own augmentation."""
 
-    def __init__(self, sources: Sequence[torch.utils.data.Dataset], weights: Sequence[float], length: int, *,
+    def __init__(self, sources: Sequence[Union["SynthDataset", "LineDataset"]], weights: Sequence[float], length: int, *,
                  seed: int = 0):
         w = np.asarray(weights, np.float64)
         if len(sources) == 0 or len(w) != len(sources) or not np.all(w >= 0) or w.sum() <= 0:

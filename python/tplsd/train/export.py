@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import os
 import warnings
-from typing import List, Optional
+from typing import List, Optional, cast
 
 import numpy as np
 import torch
@@ -106,8 +106,9 @@ def load_onnx_weights(model, path: os.PathLike) -> List[str]:
                 and bias is not None:
             new[f"{bn_name}.weight"] = torch.ones_like(bn.weight)
             new[f"{bn_name}.bias"] = torch.from_numpy(bias.copy())
-            new[f"{bn_name}.running_mean"] = torch.zeros_like(bn.running_mean)
-            new[f"{bn_name}.running_var"] = torch.full_like(bn.running_var, 1.0 - bn.eps)  # sqrt(var + eps) = 1
+            mean, var = cast(torch.Tensor, bn.running_mean), cast(torch.Tensor, bn.running_var)
+            new[f"{bn_name}.running_mean"] = torch.zeros_like(mean)
+            new[f"{bn_name}.running_var"] = torch.full_like(var, 1.0 - bn.eps)  # sqrt(var + eps) = 1
             folded.append(bn_name)
     for key, value in own.items():
         w = named.get(f"model.{key}")
@@ -119,10 +120,13 @@ def load_onnx_weights(model, path: os.PathLike) -> List[str]:
     wrong = [f"{k} {tuple(new[k].shape)} (model: {tuple(v.shape)})" for k, v in own.items()
              if k in new and new[k].shape != v.shape]
     if missing or wrong:
-        raise ValueError(f"{path} does not fit the configured model: "
-                         + "; ".join(filter(None, [missing and f"no weights for {', '.join(missing[:8])}"
-                                                   + (f" and {len(missing) - 8} more" if len(missing) > 8 else ""),
-                                                   wrong and "shapes differ: " + ", ".join(wrong[:8])])))
+        parts = []
+        if missing:
+            more = f" and {len(missing) - 8} more" if len(missing) > 8 else ""
+            parts.append(f"no weights for {', '.join(missing[:8])}{more}")
+        if wrong:
+            parts.append("shapes differ: " + ", ".join(wrong[:8]))
+        raise ValueError(f"{path} does not fit the configured model: " + "; ".join(parts))
     model.load_state_dict(new)
     return folded
 

@@ -27,7 +27,7 @@ Outputs: ``{"root": (B, 1, h, w) in (0, 1), "disp": (B, 4, h, w) in output-map p
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Dict, List
+from typing import Dict, List, Optional, cast
 
 import torch
 import torch.nn as nn
@@ -92,7 +92,7 @@ class Deformable(nn.Module):
         super().__init__()
         self.offset = nn.Conv2d(cin, 27, 3, 1, 1)
         nn.init.zeros_(self.offset.weight)
-        nn.init.zeros_(self.offset.bias)
+        nn.init.zeros_(cast(torch.Tensor, self.offset.bias))
         self.conv = DeformConv2d(cin, cout, 3, 1, 1, bias=False)
 
     def forward(self, x):
@@ -134,7 +134,7 @@ class ModelConfig:
     widths: List[int]
     blocks: List[int]
     stem: int = 64
-    decoder: List[int] = None  # output widths of the decoder blocks, deepest first
+    decoder: Optional[List[int]] = None  # output widths of the decoder blocks, deepest first
     full_res: bool = True  # four decoder blocks (heads at input resolution) or three (half)
     head: int = 64
     lsb: bool = True  # line segmentation branch
@@ -211,14 +211,15 @@ def load_mobile_encoder(model: "TPLSD", path) -> int:
     state = torch.load(path, map_location="cpu", weights_only=True)
     if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
         state = state["model"]
-    want = model.encoder.features.state_dict()
+    features = cast(nn.Module, model.encoder.features)
+    want = features.state_dict()
     got = {k[len("backbone.features."):]: v for k, v in state.items() if k.startswith("backbone.features.")}
     missing = [k for k in want if k not in got]
     wrong = [k for k in want if k in got and got[k].shape != want[k].shape]
     if missing or wrong:
         raise ValueError(f"{path}: not M-LSD tiny's MobileNetV2 encoder (missing {missing[:4]}, "
                          f"shapes differ for {wrong[:4]})")
-    model.encoder.features.load_state_dict({k: got[k] for k in want})
+    features.load_state_dict({k: got[k] for k in want})
     return len(want)
 
 
@@ -275,23 +276,26 @@ class TPLSD(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
+        if not cfg.decoder:
+            raise ValueError(f"model {cfg.arch}: decoder needs at least one width, got {cfg.decoder}")
         if cfg.arch == "hourglass":
-            self.encoder, self.decoder = StackedHourglass(cfg.decoder[0], cfg.stacks, cfg.depth), None
+            self.encoder: nn.Module = StackedHourglass(cfg.decoder[0], cfg.stacks, cfg.depth)
+            self.decoder: Optional[nn.ModuleList] = None
             deep = cfg.decoder[0]
         elif cfg.arch == "mobile":
             if cfg.head_stride not in (2, 4) or len(cfg.decoder) != 5 - cfg.head_stride // 2 - 1:
                 raise ValueError(f"mobile: head_stride {cfg.head_stride} needs {4 - cfg.head_stride // 2} decoder widths "
                                  f"(stride 16 to {cfg.head_stride}), got {cfg.decoder}")
-            self.encoder = MobileEncoder()
-            ch = self.encoder.channels  # strides 2, 4, 8, 16
+            mobile = MobileEncoder()
+            self.encoder, ch = mobile, mobile.channels  # strides 2, 4, 8, 16
             blocks, deep = [], ch[3]
             for i, width in enumerate(cfg.decoder):
                 blocks.append(DecoderBlock(deep, ch[2 - i], width))
                 deep = width
             self.decoder = nn.ModuleList(blocks)
         elif cfg.arch == "unet":
-            self.encoder = Encoder(cfg.widths, cfg.blocks, cfg.stem)
-            ch = self.encoder.channels  # [stem, w1, w2, w3, w4]
+            resnet = Encoder(cfg.widths, cfg.blocks, cfg.stem)
+            self.encoder, ch = resnet, resnet.channels  # [stem, w1, w2, w3, w4]
             blocks, deep = [], ch[4]
             for i in range(len(cfg.decoder)):
                 blocks.append(DecoderBlock(deep, ch[3 - i], cfg.decoder[i]))

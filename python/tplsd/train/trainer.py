@@ -24,7 +24,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -191,21 +191,22 @@ def _dataset(cfg, which: str, seed: int, stride: int, spec: str = "tplsd"):
     source, t = d[which], cfg["targets"]
     render, split = int(d["render_size"]) or None, bool(d["synth_split_t_junctions"])
     if which == "train" and d["mix"]:
-        sources, weights = [], []
+        sources: List[Union[SynthDataset, LineDataset]] = []
+        weights: List[float] = []
         for k, m in enumerate(d["mix"]):
             if not isinstance(m, dict) or "source" not in m or set(m) - {"source", "images", "weight", "augment"}:
                 raise ValueError(f"data.mix[{k}] = {m!r}: expected {{source = ..., images = ..., weight = ..., "
                                  "augment = {...}}")
-            aug = _augment(cfg, m.get("augment"))
+            mix_aug = _augment(cfg, m.get("augment"))
             if m["source"] == "synth":
-                sources.append(SynthDataset(int(d["mix_length"]), size, seed=seed, render_size=render, augment=aug,
+                sources.append(SynthDataset(int(d["mix_length"]), size, seed=seed, render_size=render, augment=mix_aug,
                                             map_stride=stride, targets=t, split_t_junctions=split, spec=spec))
             else:
-                sources.append(LineDataset(m["source"], m.get("images") or None, size, augment=aug, seed=seed,
+                sources.append(LineDataset(m["source"], m.get("images") or None, size, augment=mix_aug, seed=seed,
                                            map_stride=stride, targets=t, spec=spec))
             weights.append(float(m.get("weight", 1.0)))
         return MixDataset(sources, weights, int(d["mix_length"]), seed=seed)
-    aug = _augment(cfg) if which == "train" else None
+    aug: Optional[Augment] = _augment(cfg) if which == "train" else None
     if source == "synth":
         if which == "train":
             return SynthDataset(int(d["synth_length"]), size, seed=seed, render_size=render, augment=aug, map_stride=stride,
@@ -275,8 +276,8 @@ class _Log:
                 print("tplsd train: tensorboard is not installed; logging to log.jsonl only "
                       "(pip install tensorboard)", file=sys.stderr)
 
-    def write(self, step: int, kind: str, values: Dict[str, float]) -> None:
-        if not self.enabled:
+    def write(self, step: int, kind: str, values: Dict[str, Any]) -> None:
+        if not self.enabled or self.file is None:
             return
         self.file.write(json.dumps({"step": step, "kind": kind, **values}) + "\n")
         self.file.flush()
