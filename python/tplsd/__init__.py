@@ -23,7 +23,7 @@ from ._core import (
     max_image_pixels,
     set_max_image_pixels,
 )
-from .decoding import DecodeOptions, decode, decode_batch, decoder_options, encode, peaks
+from .codec import DecodeOptions, decode, decode_batch, decoder_options, encode, peaks
 from .detector import Detection, Detector, default_model_path, detect
 
 __all__ = [

@@ -19,7 +19,7 @@ MODEL_OWNED_OPTIONS = ("alpha", "logits", "nms_kernel", "scale", "clip", "canoni
 
 def _decoder_flags(args: argparse.Namespace) -> dict:
     """The decoder options given as flags (``--top-k`` for ``top_k``, ...)."""
-    from .decoding import decoder_options
+    from .codec import decoder_options
 
     names = [k for k in decoder_options() if k not in MODEL_OWNED_OPTIONS]
     return {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}

@@ -19,7 +19,7 @@ if TYPE_CHECKING:
     else:
         from typing_extensions import Unpack
 
-    from .decoding import DecodeOptions
+    from .codec import DecodeOptions
 
 if TYPE_CHECKING:
     from PIL.Image import Image as PILImage

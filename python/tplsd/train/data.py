@@ -27,7 +27,7 @@ import torch
 from PIL import Image
 
 from .. import _core
-from ..decoding import encode
+from ..codec import encode
 from ..io import load_ground_truth
 from ..lines import clip_lines, flip_lines, rescale_lines
 from ..synth import render

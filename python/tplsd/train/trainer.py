@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from .. import metrics as M
-from ..decoding import decode_batch
+from ..codec import decode_batch
 from .data import Augment, EpochSampler, LineDataset, MixDataset, SynthDataset, collate
 from .export import freeze_batchnorms, load_onnx_weights
 from .losses import tplsd_loss

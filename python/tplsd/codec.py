@@ -1,4 +1,5 @@
-"""Decoding tri-point maps into line segments with the Rust decoder.
+"""Tri-point maps to line segments and back, in Rust: ``decode`` (and ``peaks``, ``decode_batch``,
+the options' schema ``DecodeOptions``) and ``encode``, the training targets.
 
 Coordinates: origin at the image's top-left corner, x right, y down; a map pixel at row ``r``,
 column ``c`` has map coordinate ``(c, r)``, and image coordinates are map coordinates times
