@@ -14,7 +14,7 @@ from tplsd.cli import main
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 DECODING = (0.0, 0.0, 0.0, 0.0, 0.0, 0.2)  # snap, extend, trim, dedupe, merge, merge_weight: no refinement
 # The previous default model (synthetic scenes only) on the 49 images, from its model card.
-PREVIOUS = {"sAP10": 15.9, "LAP": 25.5, "FH": 0.681}
+PREVIOUS = {"sAP10": 22.4, "LAP": 29.3, "FH": 0.711}  # the 7-epoch model shipped before (MODEL_CARD.md)
 
 
 def test_default_model_is_packaged_and_small():
@@ -77,7 +77,7 @@ def test_default_model_beats_lsd_and_the_previous_default_on_real_images(shared)
         rep[name] = {k: r[k] for k in ("sAP10", "LAP", "FH")}
     assert all(rep["ours"][k] > rep["lsd"][k] for k in ("sAP10", "LAP", "FH")), rep
     assert all(rep["ours"][k] > PREVIOUS[k] for k in ("sAP10", "LAP", "FH")), rep
-    band = {"sAP10": 21.0, "LAP": 28.0, "FH": 0.70}  # measured: 22.4 / 29.3 / 0.711 (MODEL_CARD.md)
+    band = {"sAP10": 25.0, "LAP": 33.0, "FH": 0.711}  # measured: 26.4 / 34.3 / 0.716 (MODEL_CARD.md)
     assert all(rep["ours"][k] > band[k] for k in ("sAP10", "LAP", "FH")), rep
 
 
