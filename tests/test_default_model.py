@@ -39,7 +39,7 @@ def test_detect_without_a_model_uses_the_default():
     full = tplsd.detect(EXAMPLES / "room.png", threshold=0.01)
     rep = M.evaluate([{"filename": "room.png", "lines": full.lines, "scores": full.scores}], example_gt(),
                      metrics=("sap",))
-    assert rep["sAP10"] > 37, rep["sAP10"]  # 39.7 when the model was made
+    assert rep["sAP10"] > 31, rep["sAP10"]  # 33.6 when the model was made (the 7-epoch one: 39.7)
 
 
 def test_cli_detect_without_model(tmp_path, capsys):
