@@ -8,21 +8,24 @@ import pytest
 from PIL import Image
 
 import tplsd.synth as S
+from tplsd.synth.canvas import _Canvas, _Paint
+from tplsd.synth.compose import _compose
+from tplsd.synth.truth import _ground_truth
 from tplsd.cli import main
 from tplsd.io import load_ground_truth
 
 
 def flat(rgb):
-    return S._Paint(np.array(rgb, float), np.zeros(2), 0.0, 0.0, 0.0)
+    return _Paint(np.array(rgb, float), np.zeros(2), 0.0, 0.0, 0.0)
 
 
 def gt_of(cv, background=(0.5, 0.5, 0.5), split_t_junctions=False):
-    _, ids, means = S._compose(cv, flat(background))
-    return S._ground_truth(cv, ids, means, 0.06, 5.0, split_t_junctions)
+    _, ids, means = _compose(cv, flat(background))
+    return _ground_truth(cv, ids, means, 0.06, 5.0, split_t_junctions)
 
 
 def canvas(w=100, h=80):
-    return S._Canvas(w, h, np.random.default_rng(0))
+    return _Canvas(w, h, np.random.default_rng(0))
 
 
 def as_set(lines):
