@@ -236,22 +236,17 @@ def _fh_thresholds(text: Optional[str]):
         return None
     if text == "lcnn":
         return LCNN_FH_THRESHOLDS
-    if text.startswith("lin:"):
+    if text.startswith(("lin:", "log:")):
+        kind = text[:3]
         try:
             lo, hi, n = text[4:].split(":")
             import numpy as np
 
-            return [round(float(v), 10) for v in np.linspace(float(lo), float(hi), int(n))]
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"--fh-thresholds {text!r}: expected lin:LO:HI:N") from None
-    if text.startswith("log:"):
-        try:
-            lo, hi, n = text[4:].split(":")
-            import numpy as np
-
+            if kind == "lin":  # rounded: 0.01 + k * 0.01 prints as the threshold it is
+                return [round(float(v), 10) for v in np.linspace(float(lo), float(hi), int(n))]
             return [float(v) for v in np.geomspace(float(lo), float(hi), int(n))]
         except ValueError:
-            raise argparse.ArgumentTypeError(f"--fh-thresholds {text!r}: expected log:LO:HI:N") from None
+            raise argparse.ArgumentTypeError(f"--fh-thresholds {text!r}: expected {kind}:LO:HI:N") from None
     try:
         return [float(v) for v in text.split(",") if v.strip()]
     except ValueError:

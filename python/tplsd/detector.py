@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-import sys
 from typing import TYPE_CHECKING, Any, Dict, Optional, Union
 
 import numpy as np
@@ -19,10 +19,9 @@ if TYPE_CHECKING:
     else:
         from typing_extensions import Unpack
 
-    from .codec import DecodeOptions
-
-if TYPE_CHECKING:
     from PIL.Image import Image as PILImage
+
+    from .codec import DecodeOptions
 
 # What detect() reads: an image file's path, a numpy array or a PIL image.
 ImageLike = Union[str, "os.PathLike[str]", np.ndarray, "PILImage"]
@@ -94,10 +93,6 @@ class Detection:
         for x, y in self.points.reshape(-1, 2).tolist():
             canvas.ellipse([x - r, y - r, x + r, y + r], fill=(0, 160, 255))
         return im
-
-
-def _is_path(x) -> bool:
-    return isinstance(x, (str, os.PathLike))
 
 
 def _to_pil(src: ImageLike):

@@ -264,7 +264,6 @@ def calibrate_threshold(model, cfg: Dict[str, Any], progress: bool = True) -> fl
 
 class _Log:
     def __init__(self, out: Path, enabled: bool):
-        self.enabled = enabled
         self.file = open(out / "log.jsonl", "a") if enabled else None
         self.tb = None
         if enabled:
@@ -277,7 +276,7 @@ class _Log:
                       "(pip install tensorboard)", file=sys.stderr)
 
     def write(self, step: int, kind: str, values: Dict[str, Any]) -> None:
-        if not self.enabled or self.file is None:
+        if self.file is None:  # not the main process
             return
         self.file.write(json.dumps({"step": step, "kind": kind, **values}) + "\n")
         self.file.flush()

@@ -121,30 +121,23 @@ impl DecodeConfig {
         if self.nms_kernel == 0 || self.nms_kernel.is_multiple_of(2) {
             return Err(Error::InvalidValue(format!("nms_kernel must be odd and >= 1, got {}", self.nms_kernel)));
         }
-        if !(self.alpha.is_finite() && self.alpha >= 0.0) {
-            return Err(Error::InvalidValue(format!("alpha must be finite and >= 0, got {}", self.alpha)));
-        }
+        let non_negative = |name: &str, v: f32| {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                Err(Error::InvalidValue(format!("{name} must be finite and >= 0, got {v}")))
+            }
+        };
+        non_negative("alpha", self.alpha)?;
         if self.threshold.is_nan() {
             return Err(Error::InvalidValue("threshold is NaN".into()));
         }
-        if !(self.min_length.is_finite() && self.min_length >= 0.0) {
-            return Err(Error::InvalidValue(format!("min_length must be finite and >= 0, got {}", self.min_length)));
-        }
-        if !(self.dedupe.is_finite() && self.dedupe >= 0.0) {
-            return Err(Error::InvalidValue(format!("dedupe must be finite and >= 0, got {}", self.dedupe)));
-        }
-        if !(self.snap.is_finite() && self.snap >= 0.0) {
-            return Err(Error::InvalidValue(format!("snap must be finite and >= 0, got {}", self.snap)));
-        }
-        if !(self.extend.is_finite() && self.extend >= 0.0) {
-            return Err(Error::InvalidValue(format!("extend must be finite and >= 0, got {}", self.extend)));
-        }
-        if !(self.trim.is_finite() && self.trim >= 0.0) {
-            return Err(Error::InvalidValue(format!("trim must be finite and >= 0, got {}", self.trim)));
-        }
-        if !(self.merge.is_finite() && self.merge >= 0.0) {
-            return Err(Error::InvalidValue(format!("merge must be finite and >= 0, got {}", self.merge)));
-        }
+        non_negative("min_length", self.min_length)?;
+        non_negative("dedupe", self.dedupe)?;
+        non_negative("snap", self.snap)?;
+        non_negative("extend", self.extend)?;
+        non_negative("trim", self.trim)?;
+        non_negative("merge", self.merge)?;
         if !(0.0..=1.0).contains(&self.merge_weight) {
             return Err(Error::InvalidValue(format!("merge_weight must be in [0, 1], got {}", self.merge_weight)));
         }

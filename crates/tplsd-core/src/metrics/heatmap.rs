@@ -118,8 +118,12 @@ fn rasterize_one(l: &[f64; 4], w: usize, h: usize, limit: usize, mark: &mut impl
         let (x, y) = (l[0] + dx * t, l[1] + dy * t);
         ((x.floor().max(0.0) as usize).min(w - 1), (y.floor().max(0.0) as usize).min(h - 1))
     };
+    let index = |j: usize| {
+        let (x, y) = pixel(j);
+        y * w + x
+    };
     if n <= limit {
-        (0..n).for_each(|j| mark(pixel(j).1 * w + pixel(j).0));
+        (0..n).for_each(|j| mark(index(j)));
         return;
     }
     // Split the points where the line crosses the image's borders: within a stretch each axis is
@@ -140,13 +144,10 @@ fn rasterize_one(l: &[f64; 4], w: usize, h: usize, limit: usize, mark: &mut impl
         let first = ((c[0] * m).floor() as usize).saturating_sub(1);
         let last = ((c[1] * m).ceil() as usize).saturating_add(1).min(n - 1);
         if last - first <= limit {
-            (first..=last).for_each(|j| mark(pixel(j).1 * w + pixel(j).0));
+            (first..=last).for_each(|j| mark(index(j)));
             continue;
         }
-        for j in (first..first + 3).chain(last - 2..=last) {
-            let (x, y) = pixel(j);
-            mark(y * w + x);
-        }
+        (first..first + 3).chain(last - 2..=last).for_each(|j| mark(index(j)));
         let ((x0, y0), (x1, y1)) = (pixel(first + 3), pixel(last - 3));
         if y0 == y1 {
             (x0.min(x1)..=x0.max(x1)).for_each(|x| mark(y0 * w + x));
@@ -528,11 +529,7 @@ mod tests {
 
     #[test]
     fn a_segment_reaching_far_outside_marks_what_point_by_point_marks() {
-        let mut rng = 7u64;
-        let mut next = || {
-            rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (rng >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut next = crate::test_util::uniform(7);
         let (w, h) = (13, 9);
         let mut long_paths = 0;
         for i in 0..3000 {

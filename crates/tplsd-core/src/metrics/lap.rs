@@ -217,11 +217,7 @@ mod tests {
 
     #[test]
     fn culled_matching_equals_brute_force() {
-        let mut s = 3u64;
-        let mut rnd = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rnd = crate::test_util::uniform(3);
         for cfg in [LapConfig::default(), LapConfig { eta_theta: 30.0, focal: 60.0, ..LapConfig::default() }] {
             for _ in 0..40 {
                 let gt: Vec<[f64; 4]> =

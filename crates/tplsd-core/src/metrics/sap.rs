@@ -107,11 +107,8 @@ mod tests {
 
     #[test]
     fn culled_search_equals_brute_force() {
-        let mut s = 1u64;
-        let mut rnd = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (s >> 11) as f64 / (1u64 << 53) as f64 * 128.0
-        };
+        let mut uniform = crate::test_util::uniform(1);
+        let mut rnd = || uniform() * 128.0;
         for _ in 0..50 {
             let gt: Vec<[f64; 4]> = (0..40).map(|_| [rnd(), rnd(), rnd(), rnd()]).collect();
             // Predictions near ground truth (and a few far), plus exact duplicates for ties.
