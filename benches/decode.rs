@@ -5,7 +5,7 @@
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use ndarray::{Array2, Array3};
 use std::hint::black_box;
-use tplsd_core::{DecodeConfig, Maps, decode, decode_batch};
+use tplsd_core::{DecodeConfig, Maps, Refine, decode, decode_batch};
 
 /// Deterministic pseudo-random maps (xorshift), skewed towards zero like a sigmoid heatmap.
 fn maps(n: usize, seed: u64) -> (Array2<f32>, Array2<f32>, Array3<f32>) {
@@ -30,7 +30,10 @@ fn bench(c: &mut Criterion) {
         let m = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
         g.throughput(Throughput::Elements(1));
         g.bench_with_input(BenchmarkId::new("single", n), &m, |b, m| b.iter(|| decode(black_box(m), &cfg).unwrap()));
-        let refine = DecodeConfig { snap: 3.0, extend: 0.5, trim: 0.5, merge: 1.5, ..cfg.clone() };
+        let refine = DecodeConfig {
+            refine: Refine { snap_px: 3.0, extend_min_line: 0.5, trim_min_line: 0.5, merge_px: 1.5, ..Refine::OFF },
+            ..cfg.clone()
+        };
         g.bench_with_input(BenchmarkId::new("single_refine", n), &m, |b, m| {
             b.iter(|| decode(black_box(m), &refine).unwrap())
         });

@@ -192,26 +192,36 @@ def _ridged_maps(rng, h, w, passes, logits=False):
     return (root * 8 - 4, line * 8 - 4, disp) if logits else (root, line, disp)
 
 
+REFINE = ("snap_px", "extend_min_line", "trim_min_line", "merge_px", "merge_weight")
+
+
+def _options(cfg, without=()):
+    """Decoder options from a flat test setting: the refinements' fields go into ``refine``."""
+    out = {k: v for k, v in cfg.items() if k not in REFINE and k not in without}
+    refine = {k: v for k, v in cfg.items() if k in REFINE and k not in without}
+    return dict(out, refine=refine) if refine else out
+
+
 def _rust_and_reference(root, disp, line, cfg):
     """``(lines, scores)`` from the Rust decoder and from the reference, threshold 0, with ``cfg``
-    (the reference has no ``dedupe``)."""
-    kw = _ref_kwargs(cfg)
+    (flat: the refinements' fields beside the others; the reference has no ``dedupe``)."""
+    kw = _ref_kwargs(_options(cfg, REFINE))
     kw["threshold"] = 0.0
-    ref = ref_decode(root, disp, line, snap_reach=cfg.get("snap", 0.0), extend_tau=cfg.get("extend", 0.0),
-                     trim_tau=cfg.get("trim", 0.0), merge_tol=cfg.get("merge", 0.0),
+    ref = ref_decode(root, disp, line, snap_reach=cfg.get("snap_px", 0.0), extend_tau=cfg.get("extend_min_line", 0.0),
+                     trim_tau=cfg.get("trim_min_line", 0.0), merge_tol=cfg.get("merge_px", 0.0),
                      merge_weight=np.float32(cfg.get("merge_weight", 0.2)), **kw)
-    return tplsd.decode(root, disp, line, threshold=0.0, **cfg), ref
+    return tplsd.decode(root, disp, line, threshold=0.0, **_options(cfg)), ref
 
 
-@pytest.mark.parametrize("cfg", [dict(snap=3.0), dict(snap=1.0, scale=(2.0, 1.5)), dict(snap=2.0, logits=True),
-                                 dict(snap=3.0, clip=False, canonical_order=False)])
+@pytest.mark.parametrize("cfg", [dict(snap_px=3.0), dict(snap_px=1.0, scale=(2.0, 1.5)), dict(snap_px=2.0, logits=True),
+                                 dict(snap_px=3.0, clip=False, canonical_order=False)])
 @pytest.mark.parametrize("seed", range(4))
 def test_snap_equals_reference_on_random_maps(cfg, seed):
     rng = np.random.default_rng(100 + seed)
     h, w = [(64, 64), (40, 90), (96, 48), (24, 60)][seed]
     root, line, disp = _ridged_maps(rng, h, w, seed % 3 + 1, cfg.get("logits", False))
     (got, scores), (ref, ref_scores) = _rust_and_reference(root, disp, line, cfg)
-    plain, _ = tplsd.decode(root, disp, line, threshold=0.0, **{k: v for k, v in cfg.items() if k != "snap"})
+    plain, _ = tplsd.decode(root, disp, line, threshold=0.0, **_options(cfg, ["snap_px"]))
     assert got.shape == ref.shape == plain.shape and len(got) > 20
     # float64 inside both (equal here to the last bit without logits, where the sigmoids may differ)
     np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0)
@@ -225,7 +235,7 @@ def test_snap_equals_reference_on_random_maps(cfg, seed):
         along = lambda d: (d * u).sum(1)
         np.testing.assert_allclose(along(got[:, :2] - a), 0, atol=1e-3)
         np.testing.assert_allclose(along(got[:, 2:] - b), 0, atol=1e-3)
-        assert np.abs(got - plain).max() <= cfg["snap"] + 1e-3
+        assert np.abs(got - plain).max() <= cfg["snap_px"] + 1e-3
 
 
 def test_snap_moves_a_segment_sideways_onto_the_ridge():
@@ -239,19 +249,19 @@ def test_snap_moves_a_segment_sideways_onto_the_ridge():
     disp = np.zeros((4, h, w), np.float32)
     disp[:, 32, 48] = [-30, -1, 30, -1]  # decodes to (18, 31) - (78, 31): off the ridge by up to 1.9 px
     plain, _ = tplsd.decode(root, disp, line)
-    (x1, y1, x2, y2), = tplsd.decode(root, disp, line, snap=3.0)[0].tolist()
+    (x1, y1, x2, y2), = tplsd.decode(root, disp, line, refine={"snap_px": 3.0})[0].tolist()
     assert plain.tolist() == [[18.0, 31.0, 78.0, 31.0]]
     # moved along the normal of the original segment (vertical here) onto the ridge
     assert (x1, x2) == (18.0, 78.0)
     assert abs(y1 - (30.6 - 1.5)) < 0.05 and abs(y2 - (30.6 + 1.5)) < 0.05
     # out of reach: a reach of 1 px leaves it where it was
-    assert tplsd.decode(root, disp, line, snap=1.0)[0].tolist() == plain.tolist()
+    assert tplsd.decode(root, disp, line, refine={"snap_px": 1.0})[0].tolist() == plain.tolist()
     # a map without a ridge near it (flat) leaves it too
-    assert tplsd.decode(root, disp, np.full((h, w), 0.5, np.float32), snap=3.0)[0].tolist() == plain.tolist()
+    assert tplsd.decode(root, disp, np.full((h, w), 0.5, np.float32), refine={"snap_px": 3.0})[0].tolist() == plain.tolist()
 
 
-@pytest.mark.parametrize("cfg", [dict(extend=0.5), dict(extend=0.3, snap=3.0, scale=(2.0, 1.5)),
-                                 dict(extend=0.6, logits=True), dict(extend=0.5, snap=2.0, dedupe=1.5)])
+@pytest.mark.parametrize("cfg", [dict(extend_min_line=0.5), dict(extend_min_line=0.3, snap_px=3.0, scale=(2.0, 1.5)),
+                                 dict(extend_min_line=0.6, logits=True), dict(extend_min_line=0.5, snap_px=2.0, dedupe=1.5)])
 @pytest.mark.parametrize("seed", range(3))
 def test_extend_equals_reference_on_random_maps(cfg, seed):
     rng = np.random.default_rng(200 + seed)
@@ -259,13 +269,13 @@ def test_extend_equals_reference_on_random_maps(cfg, seed):
     root, line, disp = _ridged_maps(rng, h, w, seed + 1, cfg.get("logits", False))
     (got, scores), (ref, ref_scores) = _rust_and_reference(root, disp, line, cfg)
     if cfg.get("dedupe"):  # the reference has no dedupe: compare with it off, then check dedupe keeps a subset
-        all_, _ = tplsd.decode(root, disp, line, threshold=0.0, **{k: v for k, v in cfg.items() if k != "dedupe"})
+        all_, _ = tplsd.decode(root, disp, line, threshold=0.0, **_options(cfg, ["dedupe"]))
         np.testing.assert_allclose(all_, ref, atol=1e-4, rtol=0)
         assert 0 < len(got) < len(all_) and {tuple(l) for l in got.tolist()} <= {tuple(l) for l in all_.tolist()}
         return
     np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0)
     np.testing.assert_array_max_ulp(scores, ref_scores, maxulp=2)
-    plain, _ = tplsd.decode(root, disp, line, threshold=0.0, **{k: v for k, v in cfg.items() if k != "extend"})
+    plain, _ = tplsd.decode(root, disp, line, threshold=0.0, **_options(cfg, ["extend_min_line"]))
     length = lambda a: np.hypot(a[:, 2] - a[:, 0], a[:, 3] - a[:, 1])
     assert (length(got) > length(plain) + 1e-3).sum() >= 3, "extend should grow some segments on maps with ridges"
 
@@ -280,7 +290,7 @@ def test_extend_grows_a_segment_to_where_its_line_ends_and_not_past_a_corner():
     root[30, 40] = 0.9
     disp = np.zeros((4, h, w), np.float32)
     disp[:, 30, 40] = [-10, 0, 10, 0]  # decodes to (30, 30) - (50, 30): a piece of the line
-    (x1, y1, x2, y2), = tplsd.decode(root, disp, line, extend=0.5)[0].tolist()
+    (x1, y1, x2, y2), = tplsd.decode(root, disp, line, refine={"extend_min_line": 0.5})[0].tolist()
     assert (y1, y2) == (30.0, 30.0)
     # left: the ridge holds up to x = 10, where the line ends; the end stops there, less 1.5
     assert x1 == 11.5
@@ -288,22 +298,23 @@ def test_extend_grows_a_segment_to_where_its_line_ends_and_not_past_a_corner():
     # the segment's line; the end stops at x = 78, less 1.5, short of the corner rather than past it
     assert x2 == 76.5
     # the map must exceed the threshold: at 1 (the ridge's height) nothing grows
-    assert tplsd.decode(root, disp, line, extend=1.0)[0].tolist() == [[30.0, 30.0, 50.0, 30.0]]
+    assert tplsd.decode(root, disp, line, refine={"extend_min_line": 1.0})[0].tolist() == [[30.0, 30.0, 50.0, 30.0]]
 
 
-@pytest.mark.parametrize("name, value", [("snap", 2.0), ("extend", 0.5), ("trim", 0.5)])
+@pytest.mark.parametrize("name, value", [("snap_px", 2.0), ("extend_min_line", 0.5), ("trim_min_line", 0.5)])
 def test_line_map_options_need_a_line_map_and_a_valid_value(name, value):
     root = np.zeros((8, 8), np.float32)
     disp = np.zeros((4, 8, 8), np.float32)
-    with pytest.raises(tplsd.InvalidValueError, match=f"{name} = {value:g} needs a line map"):
-        tplsd.decode(root, disp, **{name: value})
+    with pytest.raises(tplsd.InvalidValueError, match=f"refine.{name} = {value:g} needs a line map"):
+        tplsd.decode(root, disp, refine={name: value})
     for bad in (-1.0, float("nan"), float("inf")):
-        with pytest.raises(tplsd.InvalidValueError, match=f"{name} must be finite and >= 0"):
-            tplsd.decode(root, disp, np.zeros((8, 8), np.float32), **{name: bad})
+        with pytest.raises(tplsd.InvalidValueError, match=f"refine.{name} must be finite and >= 0"):
+            tplsd.decode(root, disp, np.zeros((8, 8), np.float32), refine={name: bad})
 
 
-@pytest.mark.parametrize("cfg", [dict(trim=0.5), dict(trim=0.3, snap=3.0, extend=0.5, scale=(2.0, 1.5)),
-                                 dict(trim=0.6, logits=True), dict(trim=0.5, extend=0.5, clip=False)])
+@pytest.mark.parametrize("cfg", [dict(trim_min_line=0.5),
+                                 dict(trim_min_line=0.3, snap_px=3.0, extend_min_line=0.5, scale=(2.0, 1.5)),
+                                 dict(trim_min_line=0.6, logits=True), dict(trim_min_line=0.5, extend_min_line=0.5, clip=False)])
 @pytest.mark.parametrize("seed", range(3))
 def test_trim_equals_reference_on_random_maps(cfg, seed):
     rng = np.random.default_rng(300 + seed)
@@ -313,7 +324,7 @@ def test_trim_equals_reference_on_random_maps(cfg, seed):
     assert got.shape == ref.shape and len(got) > 20
     np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0)
     np.testing.assert_array_max_ulp(scores, ref_scores, maxulp=2)
-    untrimmed, _ = tplsd.decode(root, disp, line, threshold=0.0, **{k: v for k, v in cfg.items() if k != "trim"})
+    untrimmed, _ = tplsd.decode(root, disp, line, threshold=0.0, **_options(cfg, ["trim_min_line"]))
     length = lambda a: np.hypot(a[:, 2] - a[:, 0], a[:, 3] - a[:, 1])
     shorter = length(got) < length(untrimmed) - 1e-3
     assert shorter.sum() >= 3, "trim should shorten some segments on maps with ridges"
@@ -331,15 +342,15 @@ def test_trim_pulls_back_ends_past_the_line_and_leaves_ends_on_it():
     root[30, 40] = 0.9
     disp = np.zeros((4, h, w), np.float32)
     disp[:, 30, 40] = [-30, 0, 30, 0]  # decodes to (10, 30) - (70, 30): 10 px past either end
-    assert tplsd.decode(root, disp, line, trim=0.5)[0].tolist() == [[19.0, 30.0, 61.0, 30.0]]
+    assert tplsd.decode(root, disp, line, refine={"trim_min_line": 0.5})[0].tolist() == [[19.0, 30.0, 61.0, 30.0]]
     # nowhere above the threshold: unchanged
-    assert tplsd.decode(root, disp, line, trim=1.0)[0].tolist() == [[10.0, 30.0, 70.0, 30.0]]
+    assert tplsd.decode(root, disp, line, refine={"trim_min_line": 1.0})[0].tolist() == [[10.0, 30.0, 70.0, 30.0]]
     # an end more than a third of the length (20 px) off the line stays
     line[:, 20:35] = 0
-    assert tplsd.decode(root, disp, line, trim=0.5)[0].tolist() == [[10.0, 30.0, 61.0, 30.0]]
+    assert tplsd.decode(root, disp, line, refine={"trim_min_line": 0.5})[0].tolist() == [[10.0, 30.0, 61.0, 30.0]]
     # a segment lying on its line keeps its ends
     line[29:32, :] = [0.6], [1.0], [0.6]
-    assert tplsd.decode(root, disp, line, trim=0.5)[0].tolist() == [[10.0, 30.0, 70.0, 30.0]]
+    assert tplsd.decode(root, disp, line, refine={"trim_min_line": 0.5})[0].tolist() == [[10.0, 30.0, 70.0, 30.0]]
 
 
 def _pieces_maps(rng, h, w, n_lines=12, per_line=6):
@@ -372,9 +383,9 @@ def _pieces_maps(rng, h, w, n_lines=12, per_line=6):
     return root, disp
 
 
-@pytest.mark.parametrize("cfg", [dict(merge=1.5), dict(merge=2.0, merge_weight=0.5, scale=(2.0, 1.5)),
-                                 dict(merge=1.0, merge_weight=0.0, clip=False, canonical_order=False),
-                                 dict(merge=1.5, merge_weight=1.0)])
+@pytest.mark.parametrize("cfg", [dict(merge_px=1.5), dict(merge_px=2.0, merge_weight=0.5, scale=(2.0, 1.5)),
+                                 dict(merge_px=1.0, merge_weight=0.0, clip=False, canonical_order=False),
+                                 dict(merge_px=1.5, merge_weight=1.0)])
 @pytest.mark.parametrize("seed", range(4))
 def test_merge_equals_reference_on_random_maps(cfg, seed):
     rng = np.random.default_rng(400 + seed)
@@ -382,8 +393,7 @@ def test_merge_equals_reference_on_random_maps(cfg, seed):
     root, disp = _pieces_maps(rng, h, w)
     cfg = dict(cfg, nms_kernel=1)
     (got, scores), (ref, ref_scores) = _rust_and_reference(root, disp, None, cfg)
-    unmerged, plain_scores = tplsd.decode(root, disp, threshold=0.0, **{k: v for k, v in cfg.items()
-                                                                        if not k.startswith("merge")})
+    unmerged, plain_scores = tplsd.decode(root, disp, threshold=0.0, **_options(cfg, ["merge_px", "merge_weight"]))
     assert got.shape == ref.shape and 0 < len(got) < len(unmerged) - 10
     np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0)
     np.testing.assert_array_max_ulp(scores, ref_scores, maxulp=1)
@@ -414,25 +424,26 @@ def test_merge_joins_pieces_of_a_line_and_ranks_it_higher():
     put(10, 60, 0.1, 58, 10, 62, 10)      # collinear, but 2 px beyond its end: not merged
     lines, scores = tplsd.decode(root, disp, threshold=0.0, nms_kernel=1)
     assert len(lines) == 6 and scores[0] == np.float32(0.6)
-    lines, scores = tplsd.decode(root, disp, threshold=0.0, nms_kernel=1, merge=1.5)
+    lines, scores = tplsd.decode(root, disp, threshold=0.0, nms_kernel=1, refine={"merge_px": 1.5})
     merged = 1 - (1 - 0.55) * (1 - 0.2 * 0.4) * (1 - 0.2 * 0.3)  # 0.611 > 0.6
     assert scores.tolist() == pytest.approx([merged, 0.6, 0.2, 0.1], abs=1e-6)
     assert lines[0].tolist() == pytest.approx([10, 10, 56, 10], abs=1e-5)  # the union, on the best piece's line
     assert lines[1:].tolist() == [[20, 20, 40, 20], [4, 12, 14, 12], [58, 10, 62, 10]]
     # weight 0: the same geometry, the best piece's score
-    lines0, scores0 = tplsd.decode(root, disp, threshold=0.0, nms_kernel=1, merge=1.5, merge_weight=0.0)
+    lines0, scores0 = tplsd.decode(root, disp, threshold=0.0, nms_kernel=1, refine={"merge_px": 1.5, "merge_weight": 0.0})
     np.testing.assert_array_equal(lines0[1], lines[0])
     assert scores0.tolist() == pytest.approx([0.6, 0.55, 0.2, 0.1])
     # a tolerance of 3 px also takes the parallel line, which lies within 3 px of the whole one
-    assert len(tplsd.decode(root, disp, threshold=0.0, nms_kernel=1, merge=3.0)[0]) == 3
+    assert len(tplsd.decode(root, disp, threshold=0.0, nms_kernel=1, refine={"merge_px": 3.0})[0]) == 3
     # a segment nothing merges into keeps its score exactly, even one that is not a probability
     root[20, 30] = 1.7
-    assert tplsd.decode(root, disp, threshold=0.0, nms_kernel=1, merge=1.5)[1][:2].tolist() == pytest.approx([1.7, merged])
+    scores = tplsd.decode(root, disp, threshold=0.0, nms_kernel=1, refine={"merge_px": 1.5})[1]
+    assert scores[:2].tolist() == pytest.approx([1.7, merged])
 
 
-@pytest.mark.parametrize("name, bad, message", [("merge", -1.0, "merge must be finite and >= 0"),
-                                                ("merge", float("nan"), "merge must be finite and >= 0"),
-                                                ("merge", float("inf"), "merge must be finite and >= 0"),
+@pytest.mark.parametrize("name, bad, message", [("merge_px", -1.0, "merge_px must be finite and >= 0"),
+                                                ("merge_px", float("nan"), "merge_px must be finite and >= 0"),
+                                                ("merge_px", float("inf"), "merge_px must be finite and >= 0"),
                                                 ("merge_weight", 1.5, r"merge_weight must be in \[0, 1\]"),
                                                 ("merge_weight", -0.1, r"merge_weight must be in \[0, 1\]"),
                                                 ("merge_weight", float("nan"), r"merge_weight must be in \[0, 1\]")])
@@ -440,7 +451,7 @@ def test_merge_refuses_bad_values(name, bad, message):
     root = np.zeros((8, 8), np.float32)
     disp = np.zeros((4, 8, 8), np.float32)
     with pytest.raises(tplsd.InvalidValueError, match=message):
-        tplsd.decode(root, disp, **{name: bad})
+        tplsd.decode(root, disp, refine={name: bad})
 
 
 @pytest.mark.parametrize("name, value, kind", [("nms_kernel", 3.0, "cannot be interpreted as an integer"),

@@ -3,6 +3,8 @@ level on the example scene and on real Wireframe images, ahead of OpenCV's LSD (
 of the previous default model."""
 
 import json
+
+import pytest
 from pathlib import Path
 
 from PIL import Image
@@ -12,7 +14,9 @@ import tplsd.metrics as M
 from tplsd.cli import main
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
-DECODING = (0.0, 0.0, 0.0, 0.0, 0.0, 0.2)  # snap, extend, trim, dedupe, merge, merge_weight: no refinement
+# no dedupe and no refinement (snap_px, extend_min_line, trim_min_line, merge_px; merge_weight 0.2)
+DECODING = {"dedupe": 0.0, "refine": {"snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
+                                      "merge_weight": pytest.approx(0.2)}}
 # The previous default model (synthetic scenes only) on the 49 images, from its model card.
 PREVIOUS = {"sAP10": 22.4, "LAP": 29.3, "FH": 0.711}  # the 7-epoch model shipped before (MODEL_CARD.md)
 
@@ -24,8 +28,7 @@ def test_default_model_is_packaged_and_small():
     assert det.spec["family"] == "tplsd-default" and det.input_size == (320, 320)
     assert det.spec["resize"] == "area" and det.spec["color"] == "rgb"  # the `mobile` preprocessing
     d = det.spec["decode"]
-    settings = (d["snap"], d["extend"], d["trim"], d["dedupe"], d["merge"], d["merge_weight"])
-    assert settings == DECODING  # MODEL_CARD.md, "Decoding"
+    assert {"dedupe": d["dedupe"], "refine": d["refine"]} == DECODING  # MODEL_CARD.md, "Decoding"
     assert sorted(q.name for q in p.parent.iterdir()) == ["default.onnx"]  # self-contained, nothing stale beside it
 
 
@@ -111,9 +114,10 @@ def test_snap_extend_and_trim_on_the_default_models_maps_equal_the_reference(sha
     for path in images:
         o = det.run(path)
         root, disp, line = o["root"][0, 0], o["disp"][0], o["line"][0, 0]
-        plain, _ = tplsd.decode(root, disp, line, threshold=0.01, snap=0.0, extend=0.0, trim=0.0)
+        plain, _ = tplsd.decode(root, disp, line, threshold=0.01)
         for snap, extend, trim in ((3.0, 0.0, 0.0), (3.0, 0.5, 0.0), (3.0, 0.5, 0.5)):
-            got, scores = tplsd.decode(root, disp, line, threshold=0.01, snap=snap, extend=extend, trim=trim)
+            refine = tplsd.Refine(snap_px=snap, extend_min_line=extend, trim_min_line=trim)
+            got, scores = tplsd.decode(root, disp, line, threshold=0.01, refine=refine)
             ref, ref_scores = ref_decode(root, disp, line, threshold=0.01, snap_reach=snap, extend_tau=extend,
                                          trim_tau=trim)
             np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0, err_msg=str(path))

@@ -96,18 +96,28 @@ def test_detect_function_and_options(mlsd_dir, wireframe):
     assert all(tuple(l) in kept for l in fewer.lines.tolist()) and np.all(np.diff(fewer.scores) <= 0)
     with pytest.raises(tplsd.InvalidValueError, match="dedupe"):  # at construction, not at the first call
         tplsd.Detector(model, spec="mlsd", dedupe=float("nan"))
-    with pytest.raises(tplsd.InvalidValueError, match="snap = 3 needs a line map"):  # M-LSD has none
-        tplsd.Detector(model, spec="mlsd", snap=3.0)
-    with pytest.raises(tplsd.InvalidValueError, match="extend = 0.5 needs a line map"):
-        tplsd.Detector(model, spec="mlsd", extend=0.5)
-    with pytest.raises(tplsd.InvalidValueError, match="trim = 0.5 needs a line map"):
-        tplsd.Detector(model, spec="mlsd", trim=0.5)
-    # merge needs no line map: fewer segments, re-ranked best first, none scored lower than before
-    merged = tplsd.detect(path, model=model, spec="mlsd", merge=1.5)
+    with pytest.raises(tplsd.InvalidValueError, match="refine.snap_px = 3 needs a line map"):  # M-LSD has none
+        tplsd.Detector(model, spec="mlsd", refine={"snap_px": 3.0})
+    with pytest.raises(tplsd.InvalidValueError, match="refine.extend_min_line = 0.5 needs a line map"):
+        tplsd.Detector(model, spec="mlsd", refine={"extend_min_line": 0.5})
+    with pytest.raises(tplsd.InvalidValueError, match="refine.trim_min_line = 0.5 needs a line map"):
+        tplsd.Detector(model, spec="mlsd", refine={"trim_min_line": 0.5})
+    # merging needs no line map: fewer segments, re-ranked best first, none scored lower than before
+    merged = tplsd.detect(path, model=model, spec="mlsd", refine={"merge_px": 1.5})
     assert 0 < len(merged) < len(r) and np.all(np.diff(merged.scores) <= 0)
     assert merged.scores.max() >= r.scores.max() and np.all(merged.scores >= r.scores.min())
-    with pytest.raises(tplsd.InvalidValueError, match=r"merge_weight must be in \[0, 1\]"):
-        tplsd.Detector(model, spec="mlsd", merge=1.5, merge_weight=2.0)
+    with pytest.raises(tplsd.InvalidValueError, match=r"refine.merge_weight must be in \[0, 1\]"):
+        tplsd.Detector(model, spec="mlsd", refine={"merge_px": 1.5, "merge_weight": 2.0})
+    # the names before the refinements were grouped are unknown options, and so is a field of the group
+    with pytest.raises(tplsd.InvalidValueError, match="decoder option 'merge': unknown field `merge`.*`refine`"):
+        tplsd.Detector(model, spec="mlsd", merge=1.5)
+    with pytest.raises(tplsd.InvalidValueError, match="decoder option 'refine': unknown field `merge`.*`merge_px`"):
+        tplsd.Detector(model, spec="mlsd", refine={"merge": 1.5})
+    # a group given in part keeps the detector's other values
+    det = tplsd.Detector(model, spec="mlsd", refine={"merge_px": 1.5, "merge_weight": 0.5})
+    both = tplsd.detect(path, model=model, spec="mlsd", refine={"merge_px": 1.5, "merge_weight": 0.5})
+    np.testing.assert_array_equal(det(path, refine={"merge_px": 1.5}).scores, both.scores)
+    assert not np.array_equal(both.scores, merged.scores)  # merged above: weight 0.2
     with pytest.raises(tplsd.InvalidValueError, match="decoder option 'treshold': unknown field"):
         tplsd.Detector(model, spec="mlsd", treshold=0.5)
 
@@ -196,11 +206,11 @@ def test_cli_detect_reports_bad_images_and_keeps_going(mlsd_dir, wireframe, tmp_
               "--spec", "mlsd", "--dedupe", "-1"])
     assert rc == 2 and "dedupe must be finite and >= 0" in capsys.readouterr().err
     rc = cli(["detect", str(src / images(wireframe)[0].name), "--model", str(mlsd_dir / "mlsd_tiny_512_maps.onnx"),
-              "--spec", "mlsd", "--snap", "2"])
-    assert rc == 2 and "snap = 2 needs a line map" in capsys.readouterr().err
+              "--spec", "mlsd", "--snap-px", "2"])
+    assert rc == 2 and "refine.snap_px = 2 needs a line map" in capsys.readouterr().err
     rc = cli(["detect", str(src / images(wireframe)[0].name), "--model", str(mlsd_dir / "mlsd_tiny_512_maps.onnx"),
-              "--spec", "mlsd", "--merge", "1.5", "--merge-weight", "-0.5"])
-    assert rc == 2 and "merge_weight must be in [0, 1], got -0.5" in capsys.readouterr().err
+              "--spec", "mlsd", "--merge-px", "1.5", "--merge-weight", "-0.5"])
+    assert rc == 2 and "refine.merge_weight must be in [0, 1], got -0.5" in capsys.readouterr().err
 
 
 def test_without_a_packaged_model_the_error_says_what_to_do(tmp_path, capsys, wireframe, monkeypatch):

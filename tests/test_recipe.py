@@ -133,8 +133,8 @@ workers = 0
 
 [export]
 family = "toy"
-[export.decode]
-merge = 1.5
+[export.decode.refine]
+merge_px = 1.5
 """
     path = tmp_path / "toy.toml"
     path.write_text(text)
@@ -157,7 +157,7 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     ckpt = torch.load(out / "first" / "last.pt", map_location="cpu", weights_only=False)
     assert ckpt["step"] == 4 and ckpt["epoch"] == 2  # 8 samples / 4 per batch x 2 epochs, the first step kept
     det = tplsd.Detector(out / "model.onnx")
-    assert det.spec["family"] == "toy" and det.spec["decode"]["merge"] == 1.5 and det.input_size == (64, 64)
+    assert det.spec["family"] == "toy" and det.spec["decode"]["refine"]["merge_px"] == 1.5 and det.input_size == (64, 64)
     assert det.spec["normalize"] == {"mean_std": {"mean": [0.5] * 3, "std": [0.5] * 3}}
     n_train = len(json.loads((out / "labels-train.json").read_text()))
     n_val = len(json.loads((out / "labels-val.json").read_text()))

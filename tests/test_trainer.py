@@ -354,20 +354,25 @@ def test_cli_train_and_export(tmp_path, capsys):
     r = det.run(img)
     assert max(float(np.abs(o[k].numpy() - r[k]).max()) for k in ("root", "disp", "line")) < 1e-4
     assert main(["export", str(out / "last.pt"), str(tmp_path / "c.onnx"), "--calibrate", "--dedupe", "1.5",
-                 "--snap", "3", "--extend", "0.5", "--trim", "0.5", "--merge", "2", "--merge-weight", "0.3"]) == 0
+                 "--snap-px", "3", "--extend-min-line", "0.5", "--trim-min-line", "0.5", "--merge-px", "2"]) == 0
     d = tplsd.Detector(tmp_path / "c.onnx").spec["decode"]
     assert 0 < d["threshold"] < 1 and "calibrated threshold" in capsys.readouterr().err
-    assert (d["dedupe"], d["snap"], d["extend"], d["trim"]) == (1.5, 3.0, 0.5, 0.5)
-    assert (d["merge"], d["merge_weight"]) == (2.0, pytest.approx(0.3))
-    # A checkpoint written before the targets and decode.dedupe, snap, extend and trim settings existed still loads.
+    assert d["dedupe"] == 1.5
+    # the flags given, and the rest of the group at its default
+    assert d["refine"] == {"snap_px": 3.0, "extend_min_line": 0.5, "trim_min_line": 0.5, "merge_px": 2.0,
+                           "merge_weight": pytest.approx(0.2)}
+    # A checkpoint written before the targets and decode.dedupe existed still loads; so does one
+    # whose [decode] names the refinements as they were named before they were grouped.
     ck = torch.load(out / "last.pt", weights_only=False)
-    del ck["config"]["targets"], ck["config"]["decode"]["dedupe"], ck["config"]["decode"]["snap"]
-    del ck["config"]["decode"]["extend"], ck["config"]["decode"]["trim"], ck["config"]["decode"]["merge"]
+    del ck["config"]["targets"], ck["config"]["decode"]["dedupe"], ck["config"]["decode"]["refine"]
     torch.save(ck, tmp_path / "old.pt")
     _, cfg = load_checkpoint(tmp_path / "old.pt")
-    assert cfg["targets"] == DEFAULTS["targets"]
-    assert (cfg["decode"]["dedupe"], cfg["decode"]["snap"], cfg["decode"]["extend"], cfg["decode"]["trim"]) == (0.0,) * 4
-    assert cfg["decode"]["merge"] == 0.0
+    assert cfg["targets"] == DEFAULTS["targets"] and cfg["decode"] == DEFAULTS["decode"]
+    ck["config"]["decode"].update(snap=3.0, extend=0.5, trim=0.25, merge=2.0, merge_weight=0.3)
+    torch.save(ck, tmp_path / "old-names.pt")
+    _, cfg = load_checkpoint(tmp_path / "old-names.pt")
+    assert cfg["decode"]["refine"] == {"snap_px": 3.0, "extend_min_line": 0.5, "trim_min_line": 0.25, "merge_px": 2.0,
+                                       "merge_weight": 0.3}
     # errors name the problem
     assert main(["train", "--config", "nope"]) == 2
     assert "neither a file nor a bundled config" in capsys.readouterr().err

@@ -26,10 +26,10 @@ def model():
 
 
 def test_validate_models_writes_every_set_and_decoding(tmp_path, model):
-    r = run(model, "--count", "2", "--option", "merge=1.5", "--option", "nms_kernel=3", "--out", tmp_path)
+    r = run(model, "--count", "2", "--option", "refine.merge_px=1.5", "--option", "nms_kernel=3", "--out", tmp_path)
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "results.json").read_text())
-    assert res["options"] == {"merge": 1.5, "nms_kernel": 3} and isinstance(res["options"]["nms_kernel"], int)
+    assert res["options"] == {"refine": {"merge_px": 1.5}, "nms_kernel": 3} and isinstance(res["options"]["nms_kernel"], int)
     row = res["results"][str(model)]
     assert set(row) == {"plain spec", "plain raw", "zoomed spec", "zoomed raw"}
     for cell in row.values():
@@ -51,16 +51,19 @@ def test_raw_decoding_turns_off_every_refinement_of_the_default_models_spec(mode
     preset = tplsd.Detector(model, spec="tplsd").spec["decode"]
     differ = {k for k in spec if spec[k] != preset[k] and k != "threshold"}
     assert differ <= set(RAW), differ - set(RAW)
-    assert set(RAW) == {"snap", "extend", "trim", "dedupe", "merge"}  # every refinement
-    assert all(RAW[k] == preset[k] for k in RAW)
+    assert set(RAW) == {"dedupe", "refine"}
+    assert RAW["dedupe"] == preset["dedupe"]
+    # every refinement off, as in the preset (merge_weight acts only with merging on)
+    assert set(RAW["refine"]) == set(preset["refine"]) - {"merge_weight"}
+    assert all(RAW["refine"][k] == preset["refine"][k] == 0 for k in RAW["refine"])
 
 
 def test_validate_models_refuses_bad_options_and_models_up_front(tmp_path, model):
     r = run(model, "--count", "2", "--option", "trimm=0.5", "--out", tmp_path)
     assert r.returncode != 0 and "decoder option 'trimm': unknown field" in r.stderr and not (tmp_path / "results.json").exists()
-    r = run(model, "--option", "trim", "--out", tmp_path)
+    r = run(model, "--option", "refine.trim_min_line", "--out", tmp_path)
     assert r.returncode != 0 and "expected KEY=VALUE" in r.stderr
-    r = run(model, "--option", "trim=half", "--out", tmp_path)
+    r = run(model, "--option", "refine.trim_min_line=half", "--out", tmp_path)
     assert r.returncode != 0 and "'half' is not a number" in r.stderr
     r = run(tmp_path / "missing.onnx", "--count", "2", "--out", tmp_path)
     assert r.returncode != 0 and "missing.onnx" in r.stderr

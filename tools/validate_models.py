@@ -9,11 +9,11 @@ Each model runs through :class:`tplsd.Detector` at its own input size on the val
 rendered at 320, once as rendered ("plain") and once zoomed in 1.6 to 3x as the training stages 3
 to 8 zoom their scenes ("zoomed": a random crop per scene, the same for every model). Each is
 decoded twice at threshold 0.01, so that the metrics see the whole precision-recall curve: as its
-spec decodes ("spec") and with the refinements ``snap``, ``extend``, ``trim``, ``dedupe`` and
-``merge`` off ("raw").
+spec decodes ("spec") and with ``dedupe`` and every refinement (``refine``) off ("raw").
 ``--photos LABELS.json --photos-images DIR`` adds a set of real photos with teacher labels (a
 recipe's validation split: the photos chosen by file name that no stage trains on).
-``--option KEY=VALUE`` adds decoder options to the "spec" decoding of every model. Prints and
+``--option KEY=VALUE`` adds decoder options to the "spec" decoding of every model (a field of
+``refine`` as ``refine.merge_px=1.5``). Prints and
 writes a table (sAP10, LAP, FH per set and decoding) and ``results.json`` under ``--out``.
 """
 
@@ -35,7 +35,7 @@ from tplsd.train.data import affine
 VAL_SEED = 1_000_000_000
 ZOOM = (1.6, 3.0)
 FH_THRESHOLDS = [round(0.01 * i, 2) for i in range(1, 100)]
-RAW = {"snap": 0.0, "extend": 0.0, "trim": 0.0, "dedupe": 0.0, "merge": 0.0}
+RAW = {"dedupe": 0.0, "refine": {"snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0}}
 
 
 def scenes(count: int):
@@ -57,7 +57,7 @@ def parse_option(text: str):
     """``KEY=VALUE``: an integer (``nms_kernel=3``), ``true``/``false``, or a number."""
     key, _, value = text.partition("=")
     if not value:
-        raise argparse.ArgumentTypeError(f"--option {text!r}: expected KEY=VALUE, e.g. extend=0.5")
+        raise argparse.ArgumentTypeError(f"--option {text!r}: expected KEY=VALUE, e.g. refine.merge_px=1.5")
     if value.lower() in ("true", "false"):
         return key, value.lower() == "true"
     try:
@@ -68,6 +68,15 @@ def parse_option(text: str):
         return key, float(value)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--option {text!r}: {value!r} is not a number, an integer or true/false") from None
+
+
+def options_of(pairs):
+    """``[(key, value)]`` as decoder options: ``refine.merge_px`` is the ``merge_px`` of ``refine``."""
+    out: dict = {}
+    for key, value in pairs:
+        group, _, field = key.rpartition(".")
+        (out.setdefault(group, {}) if group else out)[field] = value
+    return out
 
 
 def main():
@@ -97,7 +106,7 @@ def main():
     detectors = {}
     for path in args.models:  # every model and option checked before the long part
         try:
-            detectors[path] = tplsd.Detector(path, **dict(args.option))
+            detectors[path] = tplsd.Detector(path, **options_of(args.option))
         except tplsd.TplsdError as e:
             raise SystemExit(f"error: {path}: {e}") from None
     for path, det in detectors.items():
@@ -119,7 +128,7 @@ def main():
     text = "\n".join(md)
     print(text)
     (out / "table.md").write_text(text + "\n")
-    (out / "results.json").write_text(json.dumps({"options": dict(args.option), "results": results}, indent=1))
+    (out / "results.json").write_text(json.dumps({"options": options_of(args.option), "results": results}, indent=1))
 
 
 if __name__ == "__main__":

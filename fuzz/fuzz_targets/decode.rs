@@ -19,11 +19,11 @@ fuzz_target!(|data: &[u8]| {
     cfg.top_k = if b.u8() % 2 == 0 { None } else { Some(b.u8() as usize) };
     cfg.min_length = b.value();
     cfg.dedupe = b.value().abs() % 8.0;
-    cfg.snap = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
-    cfg.extend = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
-    cfg.trim = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
-    cfg.merge = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
-    cfg.merge_weight = b.value();
+    cfg.refine.snap_px = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
+    cfg.refine.extend_min_line = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
+    cfg.refine.trim_min_line = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
+    cfg.refine.merge_px = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
+    cfg.refine.merge_weight = b.value();
     cfg.scale = [b.value(), b.value()];
     cfg.clip = b.u8() % 2 == 0;
     cfg.canonical_order = b.u8() % 2 == 0;

@@ -23,7 +23,7 @@ from ._core import (
     max_image_pixels,
     set_max_image_pixels,
 )
-from .codec import DecodeOptions, decode, decode_batch, decoder_options, encode, peaks
+from .codec import DecodeOptions, Refine, decode, decode_batch, decoder_options, encode, peaks
 from .detector import Detection, Detector, default_model_path, detect
 
 __all__ = [
@@ -36,6 +36,7 @@ __all__ = [
     "InvalidValueError",
     "ModelError",
     "NonFiniteError",
+    "Refine",
     "RuntimeLoadError",
     "ShapeError",
     "TplsdError",

@@ -13,16 +13,27 @@ IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 
 
 # Decoder options that belong to a model (its outputs, its family's NMS) and have no flag: the
-# other fields of the schema (tplsd.DecodeOptions) are flags of detect and export, by their names.
+# other fields of the schema (tplsd.DecodeOptions) are flags of detect and export, by their names;
+# the fields of a group (refine) by their own names (--snap-px for refine.snap_px).
 MODEL_OWNED_OPTIONS = ("alpha", "logits", "nms_kernel", "scale", "clip", "canonical_order")
 
 
 def _decoder_flags(args: argparse.Namespace) -> dict:
-    """The decoder options given as flags (``--top-k`` for ``top_k``, ...)."""
+    """The decoder options given as flags (``--top-k`` for ``top_k``, ``--snap-px`` for
+    ``refine.snap_px``, ...)."""
     from .codec import decoder_options
 
-    names = [k for k in decoder_options() if k not in MODEL_OWNED_OPTIONS]
-    return {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}
+    out: dict = {}
+    for k, v in decoder_options().items():
+        if k in MODEL_OWNED_OPTIONS:
+            continue
+        if isinstance(v, dict):  # a group: its given fields only, so the spec keeps the others
+            group = {f: getattr(args, f) for f in v if getattr(args, f, None) is not None}
+            if group:
+                out[k] = group
+        elif getattr(args, k, None) is not None:
+            out[k] = getattr(args, k)
+    return out
 
 
 def _expand(inputs: Sequence[str], recursive: bool = False) -> List[Path]:
@@ -380,7 +391,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if not _need_torch("export"):
         return 2
     from .train.export import export_onnx
-    from .train.trainer import load_checkpoint
+    from .train.trainer import _merge, load_checkpoint
 
     try:
         model, cfg = load_checkpoint(args.checkpoint)
@@ -388,7 +399,11 @@ def _cmd_export(args: argparse.Namespace) -> int:
         print(f"tplsd export: {e}", file=sys.stderr)
         return 2
     refine = {k: v for k, v in _decoder_flags(args).items() if k != "threshold"}
-    cfg["decode"].update(refine)  # calibrate with the decoding the spec will hold
+    try:  # calibrate with the decoding the spec will hold
+        _merge(cfg["decode"], {k: v for k, v in refine.items() if k in cfg["decode"]}, "tplsd export")
+    except ValueError as e:
+        print(f"tplsd export: {e}", file=sys.stderr)
+        return 2
     threshold = args.threshold
     if args.calibrate:
         from .train.trainer import calibrate_threshold
@@ -447,17 +462,20 @@ def build_parser() -> argparse.ArgumentParser:
                                                     "(default: the spec's)")
     d.add_argument("--dedupe", type=_number, metavar="D", help="drop segments whose endpoints both lie within D map "
                                                              "pixels of a better one, 0 = off (default: the spec's)")
-    d.add_argument("--snap", type=_number, metavar="S", help="move segments sideways onto the line map's ridge, at "
-                                                           "most S map pixels, 0 = off (default: the spec's)")
-    d.add_argument("--extend", type=_number, metavar="T", help="grow segment ends along the line map's ridge while it "
-                                                             "stays above T, 0 = off (default: the spec's)")
-    d.add_argument("--trim", type=_number, metavar="T", help="pull back segment ends that run past the line map's "
-                                                           "ridge (above T), 0 = off (default: the spec's)")
-    d.add_argument("--merge", type=_number, metavar="D", help="merge segments lying along a better one (ends within D "
-                                                            "map pixels of it or of its line), which grows to cover "
-                                                            "both and ranks higher, 0 = off (default: the spec's)")
-    d.add_argument("--merge-weight", type=_number, metavar="W", help="how much each merged segment raises the score, "
-                                                                   "in [0, 1] (default: the spec's)")
+    d.add_argument("--snap-px", type=_number, metavar="D", help="refine: move segments sideways onto the line map's "
+                                                              "ridge, at most D map pixels, 0 = off (default: the spec's)")
+    d.add_argument("--extend-min-line", type=_number, metavar="V", help="refine: grow segment ends along the line map's "
+                                                                      "ridge while it stays above the line-map value V, "
+                                                                      "0 = off (default: the spec's)")
+    d.add_argument("--trim-min-line", type=_number, metavar="V", help="refine: pull back segment ends that run past the "
+                                                                    "line map's ridge (above the line-map value V), "
+                                                                    "0 = off (default: the spec's)")
+    d.add_argument("--merge-px", type=_number, metavar="D", help="refine: merge segments lying along a better one (ends "
+                                                               "within D map pixels of it or of its line), which grows "
+                                                               "to cover both and ranks higher, 0 = off (default: the "
+                                                               "spec's)")
+    d.add_argument("--merge-weight", type=_number, metavar="W", help="refine: how much each merged segment raises the "
+                                                                   "score, in [0, 1] (default: the spec's)")
     d.add_argument("--json", metavar="OUT.json", help="write [{filename, width, height, lines, scores}] "
                                                        "(the format tplsd eval reads; filename: the file's name)")
     d.add_argument("--draw", metavar="OUT_DIR", help="write an overlay OUT_DIR/<stem>.png per image")
@@ -541,17 +559,22 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--min-length", type=_number, help="default minimum length (map pixels) stored in the spec")
     x.add_argument("--dedupe", type=_number, help="default dedupe distance (map pixels) stored in the spec, also used by "
                                                 "--calibrate: drop segments lying on a better one (default 0 = off)")
-    x.add_argument("--snap", type=_number, help="default snap reach (map pixels) stored in the spec, also used by "
-                                              "--calibrate: move segments onto the line map's ridge (default 0 = off)")
-    x.add_argument("--extend", type=_number, help="default extend threshold stored in the spec, also used by --calibrate: "
-                                                "grow segment ends along the line map's ridge (default 0 = off)")
-    x.add_argument("--trim", type=_number, help="default trim threshold stored in the spec, also used by --calibrate: "
-                                              "pull back segment ends past the line map's ridge (default 0 = off)")
-    x.add_argument("--merge", type=_number, help="default merge distance (map pixels) stored in the spec, also used by "
-                                               "--calibrate: join segments lying along a better one (default 0 = off)")
-    x.add_argument("--merge-weight", type=_number, help="default merge weight stored in the spec, also used by "
-                                                      "--calibrate: how much a merged segment raises the score "
-                                                      "(default 0.2)")
+    x.add_argument("--snap-px", type=_number, metavar="D", help="refine.snap_px stored in the spec, also used by "
+                                                              "--calibrate: move segments onto the line map's ridge, "
+                                                              "at most D map pixels (default 0 = off)")
+    x.add_argument("--extend-min-line", type=_number, metavar="V", help="refine.extend_min_line stored in the spec, "
+                                                                      "also used by --calibrate: grow segment ends "
+                                                                      "along the line map's ridge above the line-map "
+                                                                      "value V (default 0 = off)")
+    x.add_argument("--trim-min-line", type=_number, metavar="V", help="refine.trim_min_line stored in the spec, also "
+                                                                    "used by --calibrate: pull back segment ends past "
+                                                                    "the line map's ridge (default 0 = off)")
+    x.add_argument("--merge-px", type=_number, metavar="D", help="refine.merge_px stored in the spec, also used by "
+                                                               "--calibrate: join segments lying along a better one, "
+                                                               "ends within D map pixels (default 0 = off)")
+    x.add_argument("--merge-weight", type=_number, metavar="W", help="refine.merge_weight stored in the spec, also used "
+                                                                   "by --calibrate: how much a merged segment raises "
+                                                                   "the score (default 0.2)")
     x.add_argument("--family", help="model family name stored in the spec (default tplsd-<variant>)")
     x.add_argument("--dynamic", action="store_true", help="dynamic batch and input size in the graph "
                                                           "(the spec still names one input size)")

@@ -1,5 +1,5 @@
 """Tri-point maps to line segments and back, in Rust: ``decode`` (and ``peaks``, ``decode_batch``,
-the options' schema ``DecodeOptions``) and ``encode``, the training targets.
+the options' schema ``DecodeOptions`` and its ``Refine`` group) and ``encode``, the training targets.
 
 Coordinates: origin at the image's top-left corner, x right, y down; a map pixel at row ``r``,
 column ``c`` has map coordinate ``(c, r)``, and image coordinates are map coordinates times
@@ -24,6 +24,38 @@ if TYPE_CHECKING:
 Scale = Union[float, Tuple[float, float]]
 
 
+class Refine(TypedDict, total=False):
+    """The refinements (``DecodeOptions.refine``), in the order they run; each is off at 0, and a
+    group given in part keeps the spec's other values. ``_px`` are map pixels, ``_min_line``
+    line-map values (probabilities in [0, 1]). ``snap_px``, ``extend_min_line`` and
+    ``trim_min_line`` need ``line``.
+
+    - ``snap_px`` move each segment sideways onto the line map's ridge, at most this many map
+      pixels at either end (a weighted straight-line fit of the ridge along the segment's middle
+      70%; the length is kept)
+    - ``extend_min_line`` then grow each end straight on while the line map's ridge continues ahead
+      (its highest value within 1.5 map pixels across the segment above this value, and not at the
+      edge of that range), stopping 1.5 map pixels short of where it ends
+    - ``trim_min_line`` then pull back each end that runs past the ridge: stepping inward one map
+      pixel at a time, over at most a third of the segment, the end moves to one map pixel short
+      of the first point that passes the extension's ridge test with this value; unchanged when
+      none does. Use it with ``snap_px``, which puts the segment on the ridge first
+    - ``merge_px`` then merge each segment into a better one it lies along: both its ends within
+      this many map pixels of that segment, or of its line with directions within 3 degrees and
+      overlapping extents (the better one grows to cover both). A long line found at several
+      roots comes out once, whole, and ranks higher
+    - ``merge_weight`` how much a merged segment raises the score ``s`` of the one it joins:
+      ``1 - (1 - s) * prod(1 - merge_weight * s_i)`` over the joined scores ``s_i``, read as
+      probabilities (in [0, 1]; 0.2; 0 merges without changing scores)
+    """
+
+    snap_px: float
+    extend_min_line: float
+    trim_min_line: float
+    merge_px: float
+    merge_weight: float
+
+
 class DecodeOptions(TypedDict, total=False):
     """The decoder's options, each overriding the spec's (or preset's) value; ``None`` leaves it.
     The Rust ``DecodeConfig`` is the schema: its fields, types and ranges (``decoder_options()``
@@ -38,25 +70,7 @@ class DecodeOptions(TypedDict, total=False):
     - ``dedupe`` drop a segment whose endpoints both lie within this many map pixels of a
       better segment kept, a duplicate or a piece of it (0 = off; for models trained with
       ``encode(..., along_radius > 0)``, whose roots along a segment all point at its ends)
-    - ``snap`` move each segment sideways onto the line map's ridge, at most this many map pixels
-      at either end (a weighted straight-line fit of the ridge along the segment's middle 70%;
-      the length is kept). Needs ``line`` (0 = off)
-    - ``extend`` then grow each end straight on while the line map's ridge continues ahead (its
-      highest value within 1.5 map pixels across the segment above ``extend``, and not at the edge
-      of that range), stopping 1.5 map pixels short of where it ends. A line-map value, not a
-      length. Needs ``line`` (0 = off)
-    - ``trim`` then pull back each end that runs past the ridge: stepping inward one map pixel at
-      a time, over at most a third of the segment, the end moves to one map pixel short of the
-      first point that passes ``extend``'s ridge test with threshold ``trim``; unchanged when none
-      does. A line-map value. Needs ``line``; use it with ``snap``, which puts the segment on the
-      ridge first (0 = off)
-    - ``merge`` then merge each segment into a better one it lies along: both its ends within this
-      many map pixels of that segment, or of its line with directions within 3 degrees and
-      overlapping extents (the better one grows to cover both). A long line found at several
-      roots comes out once, whole, and ranks higher (0 = off)
-    - ``merge_weight`` how much a merged segment raises the score ``s`` of the one it joins:
-      ``1 - (1 - s) * prod(1 - merge_weight * s_i)`` over the joined scores ``s_i``, read as
-      probabilities (in [0, 1]; 0.2; 0 merges without changing scores)
+    - ``refine`` the refinements on the line map and merging (:class:`Refine`; all off)
     - ``scale`` map-to-image scale, a number or ``(sx, sy)`` (1)
     - ``clip`` clip segments to ``[0, W*sx] x [0, H*sy]`` (True)
     - ``canonical_order`` start = left-most endpoint, the upper one if vertical (True)
@@ -69,11 +83,7 @@ class DecodeOptions(TypedDict, total=False):
     top_k: Optional[int]
     min_length: Optional[float]
     dedupe: Optional[float]
-    snap: Optional[float]
-    extend: Optional[float]
-    trim: Optional[float]
-    merge: Optional[float]
-    merge_weight: Optional[float]
+    refine: Optional[Refine]
     scale: Optional[Scale]
     clip: Optional[bool]
     canonical_order: Optional[bool]
@@ -100,6 +110,16 @@ def _f32(a: np.ndarray, name: str) -> np.ndarray:
 
 def _options(options: Mapping[str, Any]) -> Dict[str, Any]:
     return {k: v for k, v in options.items() if v is not None}
+
+
+def _over(base: Mapping[str, Any], new: Mapping[str, Any]) -> Dict[str, Any]:
+    """Options ``new`` over ``base`` (``None`` leaves a value); a group (``refine``) given in part
+    keeps ``base``'s other fields, as the decoder does over a spec."""
+    out = dict(base)
+    for k, v in new.items():
+        if v is not None:
+            out[k] = {**out[k], **v} if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else v
+    return out
 
 
 def decode(root: np.ndarray, disp: np.ndarray, line: Optional[np.ndarray] = None, *, spec: Optional[str] = None,

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any, Dict, Optional, Union
 import numpy as np
 
 from . import _core, _runtime
+from .codec import _over
 
 if TYPE_CHECKING:
     if sys.version_info >= (3, 11):
@@ -217,7 +218,7 @@ class Detector:
         """Detect the segments of one image: a path, a numpy array ``(H, W)`` / ``(H, W, 3|4)``
         (uint8, uint16 or float in 0..1; float values outside 0..1, NaN or infinity are refused)
         or a PIL image. ``options`` override decoder settings (``scale`` is the detector's own)."""
-        opts = {**self.options, **{k: v for k, v in options.items() if v is not None}}
+        opts = _over(self.options, options)
         if isinstance(image, (str, os.PathLike)):
             lines, scores, (w, h) = self._det.detect_path(os.fspath(image), opts)
             return Detection(lines, scores, w, h, filename=os.fspath(image))

@@ -9,7 +9,7 @@ pub mod infer;
 pub mod metrics;
 pub mod segment;
 
-pub use decode::{DecodeConfig, Maps, Peak, decode, decode_batch, peaks};
+pub use decode::{DecodeConfig, Maps, Peak, Refine, decode, decode_batch, peaks};
 pub use error::{Error, Result};
 #[cfg(feature = "infer")]
 pub use infer::{Detector, ModelSpec};

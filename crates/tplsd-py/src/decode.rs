@@ -41,6 +41,15 @@ pub(crate) fn decode_config(
             for (k, v) in d.iter().filter(|(k, v)| !v.is_none() && key.is_none_or(|key| key.eq(k).unwrap_or(false))) {
                 // numpy arrays (a scale, say) as the lists serde reads
                 let v = if v.is_instance_of::<PyUntypedArray>() { v.call_method0("tolist")? } else { v };
+                // a group (`refine`) given in part keeps its other settings
+                let v = match (merged.get_item(&k)?, v.cast::<PyDict>()) {
+                    (Some(now), Ok(part)) if now.is_instance_of::<PyDict>() => {
+                        let group = now.cast_into::<PyDict>()?.copy()?;
+                        group.update(part.as_mapping())?;
+                        group.into_any()
+                    }
+                    _ => v,
+                };
                 merged.set_item(k, v)?;
             }
             Ok(pythonize::depythonize::<DecodeConfig>(merged.as_any()).map_err(|e| e.to_string()))

@@ -33,7 +33,9 @@ def model_spec(model, family: Optional[str] = None, decode: Optional[dict] = Non
     s = model.cfg.input_size
     spec.update(family=family or preset, input_name="image", input_size=[s, s])
     if decode:
-        spec["decode"].update(decode)
+        from .trainer import _merge
+
+        _merge(spec["decode"], decode, "decode settings")  # a group (refine) given in part keeps the rest
     return spec
 
 

@@ -75,12 +75,17 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
     "targets": {"sigma": 1.0, "window": 5, "along_radius": 0.0, "along_weight": 1.0},
     "run": {"seed": 0, "workers": 2, "threads": 0, "amp": True, "log_every": 20, "checkpoint_every": 200,
             "val_every": 10, "device": "auto", "max_steps": 0},  # max_steps: stop (resumably) after N steps
-    # validation decoding; dedupe > 0 (map pixels) for models trained with targets.along_radius > 0;
-    # snap > 0 (map pixels), extend > 0 and trim > 0 move, grow and pull back segments along the line
-    # map's ridge; merge > 0 (map pixels) joins segments lying along a better one (tplsd.decode)
-    "decode": {"threshold": 0.01, "alpha": 0.5, "dedupe": 0.0, "snap": 0.0, "extend": 0.0, "trim": 0.0, "merge": 0.0,
-               "merge_weight": 0.2},
+    # validation decoding (tplsd.DecodeOptions); dedupe > 0 (map pixels) for models trained with
+    # targets.along_radius > 0; [decode.refine] (tplsd.Refine) moves, grows and pulls back segments
+    # along the line map's ridge and merges those lying along a better one
+    "decode": {"threshold": 0.01, "alpha": 0.5, "dedupe": 0.0,
+               "refine": {"snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
+                          "merge_weight": 0.2}},
 }
+
+# [decode] settings of checkpoints written before the refinements were grouped: old name, new name
+_OLD_REFINE_NAMES = {"snap": "snap_px", "extend": "extend_min_line", "trim": "trim_min_line", "merge": "merge_px",
+                     "merge_weight": "merge_weight"}
 
 
 def load_config(config: Optional[str] = None, overrides: Sequence[str] = ()) -> Dict[str, Any]:
@@ -111,7 +116,13 @@ def load_config(config: Optional[str] = None, overrides: Sequence[str] = ()) -> 
 
 
 def with_defaults(saved: Dict[str, Any]) -> Dict[str, Any]:
-    """A checkpoint's config with the defaults of the settings added since it was written."""
+    """A checkpoint's config with the defaults of the settings added since it was written (and
+    its [decode] refinements under their present names)."""
+    saved = copy.deepcopy(saved)
+    dec = saved.get("decode", {})
+    for old, new in _OLD_REFINE_NAMES.items():
+        if old in dec:
+            dec.setdefault("refine", {})[new] = dec.pop(old)
     cfg = copy.deepcopy(DEFAULTS)
     _merge(cfg, saved, "checkpoint config")
     return cfg

@@ -25,36 +25,9 @@ pub struct DecodeConfig {
     /// displacement targets along the whole segment (`EncodeConfig::along_radius`), whose roots
     /// away from the midpoint repeat the segment. 0 disables it (TP-LSD, M-LSD).
     pub dedupe: f32,
-    /// When positive, move each segment sideways onto the ridge of the line map, at most this many
-    /// map pixels at either end: the ridge's offset across the segment, found at points along its
-    /// middle 70% (to a sub-pixel peak), is fitted with a straight line (weighted by the line
-    /// map's value there), and each end moves across the segment by the fit's value there; the
-    /// extent along the segment does not change. Needs a line map. 0 disables it (TP-LSD, M-LSD).
-    pub snap: f32,
-    /// When positive, grow each end of a segment (after `snap`) straight on while the line map's
-    /// ridge continues ahead of it: in steps of one map pixel, the highest line-map value across
-    /// the segment within 1.5 map pixels must exceed `extend` and lie inside that range, not at
-    /// its edge. The end stops at the last such step, less 1.5 map pixels (about the half-width
-    /// of the ridge of a line it meets). Needs a line map. 0 disables it (TP-LSD, M-LSD).
-    pub extend: f32,
-    /// When positive, pull back each end of a segment (after `snap` and `extend`) that overshoots
-    /// the line map's ridge: stepping inward from the end one map pixel at a time, over at most a
-    /// third of the segment's length, the end moves to one map pixel short of the first point
-    /// that passes `extend`'s ridge test with this threshold; unchanged when none does. Meant to
-    /// follow `snap`, which puts the segment on the ridge first. Needs a line map. 0 disables it
-    /// (TP-LSD, M-LSD).
-    pub trim: f32,
-    /// When positive, merge each segment (after all the above) into a better one it lies along:
-    /// both its ends within this many map pixels of that segment, or of that segment's line with
-    /// their directions within 3 degrees and their extents along it overlapping (the better one
-    /// then grows to cover both). A long line found at several roots comes out once, whole, and
-    /// ranked higher than a line found at one: see `merge_weight`. 0 disables it (TP-LSD, M-LSD).
-    pub merge: f32,
-    /// How much each segment merged into another raises that one's score `s`: the merged score is
-    /// `1 - (1 - s) * prod(1 - merge_weight * s_i)` over the merged segments' scores `s_i` (all
-    /// read as probabilities, clamped to [0, 1]); a segment nothing merges into keeps its score.
-    /// In [0, 1]; 0 merges without changing scores.
-    pub merge_weight: f32,
+    /// Refinements of each segment on the line map and merging, applied after the length filter
+    /// in a fixed order (snap, extend, trim; then `dedupe`; then merge); all off by default.
+    pub refine: Refine,
     /// Map-to-image scale `[sx, sy]`: image coordinate = map coordinate * scale. Deserialises
     /// from a pair or from one number for both axes.
     #[serde(deserialize_with = "number_or_pair")]
@@ -63,6 +36,56 @@ pub struct DecodeConfig {
     pub clip: bool,
     /// Put endpoints in canonical order (start = left-most; for vertical segments the upper one).
     pub canonical_order: bool,
+}
+
+/// The refinements, in the order they run. The names carry their units: `_px` are map pixels,
+/// `_min_line` are line-map values (probabilities, in [0, 1]), `merge_weight` is a weight in
+/// [0, 1]. `snap_px`, `extend_min_line` and `trim_min_line` need a line map. TP-LSD and M-LSD use
+/// none of them ([`Refine::OFF`]).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Refine {
+    /// When positive, move each segment sideways onto the ridge of the line map, at most this many
+    /// map pixels at either end: the ridge's offset across the segment, found at points along its
+    /// middle 70% (to a sub-pixel peak), is fitted with a straight line (weighted by the line
+    /// map's value there), and each end moves across the segment by the fit's value there; the
+    /// extent along the segment does not change. 0 disables it.
+    pub snap_px: f32,
+    /// When positive, grow each end of a segment (after snapping) straight on while the line
+    /// map's ridge continues ahead of it: in steps of one map pixel, the highest line-map value
+    /// across the segment within 1.5 map pixels must exceed this value and lie inside that range,
+    /// not at its edge. The end stops at the last such step, less 1.5 map pixels (about the
+    /// half-width of the ridge of a line it meets). 0 disables it.
+    pub extend_min_line: f32,
+    /// When positive, pull back each end of a segment (after snapping and extending) that
+    /// overshoots the line map's ridge: stepping inward from the end one map pixel at a time, over
+    /// at most a third of the segment's length, the end moves to one map pixel short of the first
+    /// point that passes the extension's ridge test with this value; unchanged when none does.
+    /// Meant to follow `snap_px`, which puts the segment on the ridge first. 0 disables it.
+    pub trim_min_line: f32,
+    /// When positive, merge each segment (after all the above) into a better one it lies along:
+    /// both its ends within this many map pixels of that segment, or of that segment's line with
+    /// their directions within 3 degrees and their extents along it overlapping (the better one
+    /// then grows to cover both). A long line found at several roots comes out once, whole, and
+    /// ranked higher than a line found at one: see `merge_weight`. 0 disables it.
+    pub merge_px: f32,
+    /// How much each segment merged into another raises that one's score `s`: the merged score is
+    /// `1 - (1 - s) * prod(1 - merge_weight * s_i)` over the merged segments' scores `s_i` (all
+    /// read as probabilities, clamped to [0, 1]); a segment nothing merges into keeps its score.
+    /// In [0, 1]; 0 merges without changing scores.
+    pub merge_weight: f32,
+}
+
+impl Refine {
+    /// No refinement (TP-LSD's and M-LSD's decoding); `merge_weight` 0.2 for when merging is on.
+    pub const OFF: Refine =
+        Refine { snap_px: 0.0, extend_min_line: 0.0, trim_min_line: 0.0, merge_px: 0.0, merge_weight: 0.2 };
+}
+
+impl Default for Refine {
+    fn default() -> Self {
+        Self::OFF
+    }
 }
 
 impl Default for DecodeConfig {
@@ -83,11 +106,7 @@ impl DecodeConfig {
             top_k: None,
             min_length: 0.0,
             dedupe: 0.0,
-            snap: 0.0,
-            extend: 0.0,
-            trim: 0.0,
-            merge: 0.0,
-            merge_weight: 0.2,
+            refine: Refine::OFF,
             scale: [1.0, 1.0],
             clip: true,
             canonical_order: true,
@@ -111,9 +130,17 @@ impl DecodeConfig {
         }
     }
 
-    /// The first setting that is on and needs a line map (`snap`, `extend`, `trim`), with its value.
+    /// The first setting that is on and needs a line map (`refine.snap_px`, `refine.extend_min_line`,
+    /// `refine.trim_min_line`), with its value.
     pub fn needs_line_map(&self) -> Option<(&'static str, f32)> {
-        [("snap", self.snap), ("extend", self.extend), ("trim", self.trim)].into_iter().find(|&(_, v)| v > 0.0)
+        let r = &self.refine;
+        [
+            ("refine.snap_px", r.snap_px),
+            ("refine.extend_min_line", r.extend_min_line),
+            ("refine.trim_min_line", r.trim_min_line),
+        ]
+        .into_iter()
+        .find(|&(_, v)| v > 0.0)
     }
 
     /// Checks every field's range.
@@ -134,12 +161,13 @@ impl DecodeConfig {
         }
         non_negative("min_length", self.min_length)?;
         non_negative("dedupe", self.dedupe)?;
-        non_negative("snap", self.snap)?;
-        non_negative("extend", self.extend)?;
-        non_negative("trim", self.trim)?;
-        non_negative("merge", self.merge)?;
-        if !(0.0..=1.0).contains(&self.merge_weight) {
-            return Err(Error::InvalidValue(format!("merge_weight must be in [0, 1], got {}", self.merge_weight)));
+        let r = &self.refine;
+        non_negative("refine.snap_px", r.snap_px)?;
+        non_negative("refine.extend_min_line", r.extend_min_line)?;
+        non_negative("refine.trim_min_line", r.trim_min_line)?;
+        non_negative("refine.merge_px", r.merge_px)?;
+        if !(0.0..=1.0).contains(&r.merge_weight) {
+            return Err(Error::InvalidValue(format!("refine.merge_weight must be in [0, 1], got {}", r.merge_weight)));
         }
         if !self.scale.iter().all(|s| s.is_finite() && *s > 0.0) {
             return Err(Error::InvalidValue(format!("scale must be finite and > 0, got {:?}", self.scale)));
@@ -175,11 +203,23 @@ mod tests {
             ("threshold", DecodeConfig { threshold: f32::NAN, ..base.clone() }),
             ("min_length", DecodeConfig { min_length: f32::INFINITY, ..base.clone() }),
             ("dedupe", DecodeConfig { dedupe: -0.5, ..base.clone() }),
-            ("snap", DecodeConfig { snap: f32::NAN, ..base.clone() }),
-            ("extend", DecodeConfig { extend: -1.0, ..base.clone() }),
-            ("trim", DecodeConfig { trim: -1.0, ..base.clone() }),
-            ("merge", DecodeConfig { merge: f32::NEG_INFINITY, ..base.clone() }),
-            ("merge_weight", DecodeConfig { merge_weight: 1.5, ..base.clone() }),
+            ("refine.snap_px", DecodeConfig { refine: Refine { snap_px: f32::NAN, ..Refine::OFF }, ..base.clone() }),
+            (
+                "refine.extend_min_line",
+                DecodeConfig { refine: Refine { extend_min_line: -1.0, ..Refine::OFF }, ..base.clone() },
+            ),
+            (
+                "refine.trim_min_line",
+                DecodeConfig { refine: Refine { trim_min_line: -1.0, ..Refine::OFF }, ..base.clone() },
+            ),
+            (
+                "refine.merge_px",
+                DecodeConfig { refine: Refine { merge_px: f32::NEG_INFINITY, ..Refine::OFF }, ..base.clone() },
+            ),
+            (
+                "refine.merge_weight",
+                DecodeConfig { refine: Refine { merge_weight: 1.5, ..Refine::OFF }, ..base.clone() },
+            ),
             ("scale", DecodeConfig { scale: [1.0, 0.0], ..base.clone() }),
         ];
         for (name, cfg) in bad {
@@ -191,7 +231,8 @@ mod tests {
         assert_eq!(DecodeConfig::preset("mlsd").unwrap(), DecodeConfig::mlsd());
         assert!(DecodeConfig::preset("nope").unwrap_err().to_string().contains("nope"));
         assert_eq!(DecodeConfig::mlsd().needs_line_map(), None);
-        assert_eq!(DecodeConfig { extend: 0.5, ..base }.needs_line_map(), Some(("extend", 0.5)));
+        let extend = DecodeConfig { refine: Refine { extend_min_line: 0.5, ..Refine::OFF }, ..base };
+        assert_eq!(extend.needs_line_map(), Some(("refine.extend_min_line", 0.5)));
     }
 
     #[test]
@@ -206,5 +247,23 @@ mod tests {
         assert!(e.contains("a number or a pair of numbers"), "{e}");
         let e = serde_json::from_str::<DecodeConfig>(r#"{"treshold": 0.5}"#).unwrap_err().to_string();
         assert!(e.contains("unknown field `treshold`"), "{e}");
+    }
+
+    #[test]
+    fn refinements_deserialise_as_a_group_whose_missing_fields_are_off() {
+        let c: DecodeConfig = serde_json::from_str(r#"{"refine": {"merge_px": 1.5}}"#).unwrap();
+        assert_eq!(c.refine, Refine { merge_px: 1.5, ..Refine::OFF });
+        assert_eq!(c, DecodeConfig { refine: Refine { merge_px: 1.5, ..Refine::OFF }, ..DecodeConfig::tplsd() });
+        // in the order they run
+        let json = serde_json::to_string(&Refine::OFF).unwrap();
+        assert_eq!(
+            json,
+            r#"{"snap_px":0.0,"extend_min_line":0.0,"trim_min_line":0.0,"merge_px":0.0,"merge_weight":0.2}"#
+        );
+        // the names before the group are not read as it
+        let e = serde_json::from_str::<DecodeConfig>(r#"{"snap": 1.0}"#).unwrap_err().to_string();
+        assert!(e.contains("unknown field `snap`") && e.contains("refine"), "{e}");
+        let e = serde_json::from_str::<DecodeConfig>(r#"{"refine": {"merge": 1.0}}"#).unwrap_err().to_string();
+        assert!(e.contains("unknown field `merge`") && e.contains("merge_px"), "{e}");
     }
 }

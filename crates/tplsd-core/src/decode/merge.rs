@@ -181,7 +181,7 @@ impl ReachGrid {
 #[cfg(test)]
 mod tests {
     use crate::Segment;
-    use crate::decode::{DecodeConfig, Maps, decode, decode_batch};
+    use crate::decode::{DecodeConfig, Maps, Refine, decode, decode_batch};
     use ndarray::{Array2, Array3};
 
     #[test]
@@ -201,7 +201,8 @@ mod tests {
         put(20, 30, 0.6, [20.0, 20.0, 40.0, 20.0]); // another line, found once
         put(10, 60, 0.1, [58.0, 10.0, 62.0, 10.0]); // collinear, 2 px past the end: stays apart
         let m = Maps::new(root.view(), disp.view(), None).unwrap();
-        let cfg = DecodeConfig { threshold: 0.0, nms_kernel: 1, merge: 1.5, ..DecodeConfig::tplsd() };
+        let refine = Refine { merge_px: 1.5, ..Refine::OFF };
+        let cfg = DecodeConfig { threshold: 0.0, nms_kernel: 1, refine, ..DecodeConfig::tplsd() };
         let got = decode(&m, &cfg).unwrap();
         let want = (1.0 - (1.0 - 0.55f64) * (1.0 - 0.2 * 0.4) * (1.0 - 0.2 * 0.3)) as f32;
         assert_eq!(got.len(), 3);
@@ -210,9 +211,11 @@ mod tests {
         assert!(ends.iter().zip([10.0, 10.0, 56.0, 10.0]).all(|(a, b)| (a - b).abs() < 1e-5), "{ends:?}");
         assert_eq!(got[1], Segment::new(20.0, 20.0, 40.0, 20.0, 0.6));
         assert_eq!(got[2].to_array(), [58.0, 10.0, 62.0, 10.0]);
-        let unscored = decode(&m, &DecodeConfig { merge_weight: 0.0, ..cfg.clone() }).unwrap();
+        let unscored =
+            decode(&m, &DecodeConfig { refine: Refine { merge_weight: 0.0, ..refine }, ..cfg.clone() }).unwrap();
         assert_eq!(unscored.iter().map(|s| s.score).collect::<Vec<_>>(), vec![0.6, 0.55, 0.1]);
-        for bad in [DecodeConfig { merge: -1.0, ..cfg.clone() }, DecodeConfig { merge_weight: 1.5, ..cfg }] {
+        let bad_refine = [Refine { merge_px: -1.0, ..refine }, Refine { merge_weight: 1.5, ..refine }];
+        for bad in bad_refine.map(|refine| DecodeConfig { refine, ..cfg.clone() }) {
             assert!(decode_batch(std::slice::from_ref(&m), &bad).unwrap_err().to_string().contains("merge"));
         }
     }

@@ -9,13 +9,13 @@
 //!    index, and the first `top_k` kept;
 //! 4. each peak `(c, r)` gives `start = (c, r) + disp[0..2]`, `end = (c, r) + disp[2..4]` in map
 //!    pixels; segments not longer than `min_length` map pixels are dropped;
-//! 5. with a line map and `snap`, `extend` or `trim` on (not in the paper), each segment is moved
-//!    sideways onto the line map's ridge, its ends grown along the ridge, and ends past the ridge
-//!    pulled back, in that order;
+//! 5. with a line map and [`Refine`]'s `snap_px`, `extend_min_line` or `trim_min_line` on (not in
+//!    the paper), each segment is moved sideways onto the line map's ridge, its ends grown along
+//!    the ridge, and ends past the ridge pulled back, in that order;
 //! 6. with `dedupe > 0` (not in the paper), a segment whose two endpoints both lie within `dedupe`
 //!    map pixels of a better segment already kept is dropped as a duplicate or a piece of it;
-//! 7. with `merge > 0` (not in the paper), the segments left are merged in score order: one that
-//!    lies along a better one (both ends within `merge` map pixels of it, or of its line at an
+//! 7. with `refine.merge_px > 0` (not in the paper), the segments left are merged in score order:
+//!    one that lies along a better one (both ends within `merge_px` map pixels of it, or of its line at an
 //!    angle under 3 degrees with their extents overlapping) is joined to it, which grows to cover
 //!    both and gains confidence: its score becomes `1 - (1 - s) * prod(1 - merge_weight * s_i)`
 //!    over the segments joined to it; the segments are then re-ranked by these scores;
@@ -31,7 +31,7 @@ mod refine;
 use ndarray::Axis;
 use rayon::prelude::*;
 
-pub use config::DecodeConfig;
+pub use config::{DecodeConfig, Refine};
 pub use maps::Maps;
 pub use peaks::{Peak, peaks};
 
@@ -83,16 +83,17 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
         // (a displacement of 1e7 took seconds in snap, found by fuzzing).
         let refinable = m.length() <= reach_limit;
         if let Some(line) = maps.line.as_ref().filter(|_| refinable) {
-            if cfg.snap > 0.0 {
+            let r = &cfg.refine;
+            if r.snap_px > 0.0 {
                 // The reach is sampled across the segment: beyond the map's size it finds nothing
                 // more (and a reach of 1e30 never returned; found by fuzzing).
-                m = snap(m, line, cfg.logits, cfg.snap.min(reach_limit));
+                m = snap(m, line, cfg.logits, r.snap_px.min(reach_limit));
             }
-            if cfg.extend > 0.0 {
-                m = extend(m, line, cfg.logits, cfg.extend);
+            if r.extend_min_line > 0.0 {
+                m = extend(m, line, cfg.logits, r.extend_min_line);
             }
-            if cfg.trim > 0.0 {
-                m = trim(m, line, cfg.logits, cfg.trim);
+            if r.trim_min_line > 0.0 {
+                m = trim(m, line, cfg.logits, r.trim_min_line);
             }
         }
         if cfg.dedupe > 0.0 {
@@ -104,8 +105,8 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
         }
         kept.push(m);
     }
-    if cfg.merge > 0.0 {
-        kept = merge(&kept, cfg.merge, cfg.merge_weight);
+    if cfg.refine.merge_px > 0.0 {
+        kept = merge(&kept, cfg.refine.merge_px, cfg.refine.merge_weight);
     }
     let [sx, sy] = cfg.scale;
     let inside = |v: glam::Vec2| v.x >= 0.0 && v.y >= 0.0 && v.x <= bw && v.y <= bh;
@@ -152,8 +153,8 @@ mod tests {
         disp[[0, 4, 4]] = -1e30;
         disp[[2, 4, 4]] = 1e30;
         let m = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
-        let cfg =
-            DecodeConfig { threshold: 0.5, snap: 3.0, extend: 0.5, trim: 0.5, clip: false, ..DecodeConfig::tplsd() };
+        let refine = Refine { snap_px: 3.0, extend_min_line: 0.5, trim_min_line: 0.5, ..Refine::OFF };
+        let cfg = DecodeConfig { threshold: 0.5, refine, clip: false, ..DecodeConfig::tplsd() };
         let got = decode(&m, &cfg).unwrap(); // without the limit, this call does not return
         assert_eq!(got[0].start.x, 4.0 - 1e30);
         // A snap reach far beyond the map is the map's size (1e30 never returned either).
@@ -161,8 +162,12 @@ mod tests {
         disp[[0, 4, 4]] = -3.0;
         disp[[2, 4, 4]] = 3.0;
         let m = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
-        let huge = DecodeConfig { threshold: 0.5, snap: 1e30, ..DecodeConfig::tplsd() };
-        let within = DecodeConfig { snap: 2.0 * 128f32.sqrt(), ..huge.clone() };
+        let snap = |snap_px| DecodeConfig {
+            threshold: 0.5,
+            refine: Refine { snap_px, ..Refine::OFF },
+            ..DecodeConfig::tplsd()
+        };
+        let (huge, within) = (snap(1e30), snap(2.0 * 128f32.sqrt()));
         assert_eq!(decode(&m, &huge).unwrap(), decode(&m, &within).unwrap());
     }
 

@@ -163,7 +163,7 @@ pub(super) fn trim(seg: Segment, line: &ArrayView2<f32>, logits: bool, tau: f32)
 
 #[cfg(test)]
 mod tests {
-    use crate::decode::{DecodeConfig, Maps, decode};
+    use crate::decode::{DecodeConfig, Maps, Refine, decode};
     use ndarray::{Array2, Array3};
 
     #[test]
@@ -181,14 +181,15 @@ mod tests {
             disp[[c, 32, 48]] = v;
         }
         let maps = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
-        let at = |snap: f32| decode(&maps, &DecodeConfig { snap, ..DecodeConfig::tplsd() }).unwrap()[0].to_array();
+        let cfg = |snap_px| DecodeConfig { refine: Refine { snap_px, ..Refine::OFF }, ..DecodeConfig::tplsd() };
+        let at = |snap_px: f32| decode(&maps, &cfg(snap_px)).unwrap()[0].to_array();
         assert_eq!(at(0.0), [18.0, 31.0, 78.0, 31.0]);
         let [x1, y1, x2, y2] = at(3.0);
         assert_eq!((x1, x2), (18.0, 78.0)); // across the segment only
         assert!((y1 - 29.1).abs() < 0.05 && (y2 - 32.1).abs() < 0.05, "{y1} {y2}");
         assert_eq!(at(1.0), at(0.0)); // the ridge is out of reach at the left end
         let none = Maps::new(root.view(), disp.view(), None).unwrap();
-        let e = decode(&none, &DecodeConfig { snap: 3.0, ..DecodeConfig::tplsd() }).unwrap_err();
+        let e = decode(&none, &cfg(3.0)).unwrap_err();
         assert!(e.to_string().contains("needs a line map"), "{e}");
     }
 
@@ -212,7 +213,10 @@ mod tests {
         disp[[0, 30, 40]] = -10.0;
         disp[[2, 30, 40]] = 10.0;
         let maps = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
-        let at = |extend: f32| decode(&maps, &DecodeConfig { extend, ..DecodeConfig::tplsd() }).unwrap()[0].to_array();
+        let at = |extend_min_line: f32| {
+            let cfg = DecodeConfig { refine: Refine { extend_min_line, ..Refine::OFF }, ..DecodeConfig::tplsd() };
+            decode(&maps, &cfg).unwrap()[0].to_array()
+        };
         assert_eq!(at(0.0), [30.0, 30.0, 50.0, 30.0]);
         // to the line's end at x = 10, and to x = 78 before the crossing ridge, each less 1.5
         assert_eq!(at(0.5), [11.5, 30.0, 76.5, 30.0]);
@@ -237,9 +241,10 @@ mod tests {
         let mut disp = Array3::<f32>::zeros((4, h, w));
         disp[[0, 30, 40]] = -30.0;
         disp[[2, 30, 40]] = 30.0;
-        let at = |line: &Array2<f32>, trim: f32| {
+        let at = |line: &Array2<f32>, trim_min_line: f32| {
             let maps = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
-            decode(&maps, &DecodeConfig { trim, ..DecodeConfig::tplsd() }).unwrap()[0].to_array()
+            let cfg = DecodeConfig { refine: Refine { trim_min_line, ..Refine::OFF }, ..DecodeConfig::tplsd() };
+            decode(&maps, &cfg).unwrap()[0].to_array()
         };
         let line = maps_at(20, 60);
         assert_eq!(at(&line, 0.0), [10.0, 30.0, 70.0, 30.0]);

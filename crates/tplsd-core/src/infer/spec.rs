@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use serde::{Deserialize, Serialize};
+use serde::{Deserialize, Deserializer, Serialize};
 
 use crate::decode::DecodeConfig;
 use crate::{Error, Result};
@@ -92,13 +92,15 @@ pub struct ModelSpec {
     #[serde(default)]
     pub line_output: Option<String>,
     /// Decoder defaults; `scale` is ignored (the detector sets it from the image and map sizes).
-    #[serde(default)]
+    /// Files written before the refinements were grouped (`snap`, `extend`, `trim`, `merge` and
+    /// `merge_weight` beside the other settings) are read into [`crate::Refine`].
+    #[serde(default, deserialize_with = "decode_with_old_names")]
     pub decode: DecodeConfig,
 }
 
 impl ModelSpec {
     /// Checks decoder settings for this model: their ranges, and that what they need exists
-    /// (`snap`, `extend` and `trim` need a line output).
+    /// (`refine.snap_px`, `refine.extend_min_line` and `refine.trim_min_line` need a line output).
     pub fn check_decode(&self, cfg: &DecodeConfig) -> Result<()> {
         cfg.validate()?;
         match (&self.line_output, cfg.needs_line_map()) {
@@ -202,9 +204,37 @@ impl ModelSpec {
     }
 }
 
+/// The refinements' names before they were grouped, and their names in [`crate::Refine`].
+const OLD_REFINE_NAMES: [(&str, &str); 5] = [
+    ("snap", "snap_px"),
+    ("extend", "extend_min_line"),
+    ("trim", "trim_min_line"),
+    ("merge", "merge_px"),
+    ("merge_weight", "merge_weight"),
+];
+
+/// A spec's `decode`, in either layout: models exported by earlier versions keep working.
+fn decode_with_old_names<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<DecodeConfig, D::Error> {
+    use serde::de::Error as _;
+    let mut value = serde_json::Value::deserialize(d)?;
+    if let Some(top) = value.as_object_mut() {
+        for (old, new) in OLD_REFINE_NAMES {
+            if let Some(v) = top.remove(old) {
+                let refine = top.entry("refine").or_insert_with(|| serde_json::json!({}));
+                let Some(refine) = refine.as_object_mut() else { break }; // serde reports the type
+                if refine.insert(new.to_string(), v).is_some() {
+                    return Err(D::Error::custom(format!("decode.{old} and decode.refine.{new} are the same setting")));
+                }
+            }
+        }
+    }
+    DecodeConfig::deserialize(value).map_err(D::Error::custom)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::Refine;
 
     #[test]
     fn json_round_trip_and_errors() {
@@ -214,5 +244,26 @@ mod tests {
         let e = ModelSpec::from_json("{\"family\": 3}", Path::new("bad.json")).unwrap_err();
         assert!(e.to_string().starts_with("bad.json: invalid model spec"), "{e}");
         assert!(ModelSpec::from_name_or_file("no-such-spec").is_err());
+    }
+
+    #[test]
+    fn a_spec_with_the_refinements_old_names_reads_into_the_group() {
+        // `decode` as tplsd export wrote it before the refinements were grouped
+        let old = r#"{"family": "old", "layout": "nchw", "color": "rgb", "normalize": "none", "resize": "area",
+            "root_output": "root", "disp_output": "disp", "line_output": "line",
+            "decode": {"threshold": 0.7738820314407349, "snap": 1.0, "extend": 0.5, "trim": 0.25, "merge": 1.5,
+                       "merge_weight": 0.3, "scale": [1.0, 1.0]}}"#;
+        let spec = ModelSpec::from_json(old, Path::new("old.json")).unwrap();
+        let refine =
+            Refine { snap_px: 1.0, extend_min_line: 0.5, trim_min_line: 0.25, merge_px: 1.5, merge_weight: 0.3 };
+        assert_eq!(spec.decode, DecodeConfig { threshold: 0.773_882_03, refine, ..DecodeConfig::tplsd() });
+        // written back in the new layout, and read again
+        assert!(spec.to_json().contains(r#""refine":{"snap_px":1.0"#), "{}", spec.to_json());
+        assert_eq!(ModelSpec::from_json(&spec.to_json(), Path::new("new.json")).unwrap(), spec);
+        let both = old.replace(r#""merge": 1.5,"#, r#""merge": 1.5, "refine": {"merge_px": 2},"#);
+        let e = ModelSpec::from_json(&both, Path::new("both.json")).unwrap_err().to_string();
+        assert!(e.contains("decode.merge and decode.refine.merge_px are the same setting"), "{e}");
+        let e = ModelSpec::from_json(&old.replace("\"snap\"", "\"snapp\""), Path::new("typo.json")).unwrap_err();
+        assert!(e.to_string().contains("unknown field `snapp`"), "{e}");
     }
 }
