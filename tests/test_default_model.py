@@ -17,8 +17,8 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 # no dedupe and no refinement (snap_px, extend_min_line, trim_min_line, merge_px; merge_weight 0.2)
 DECODING = {"dedupe": 0.0, "refine": {"snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
                                       "merge_weight": pytest.approx(0.2)}}
-# The previous default model (synthetic scenes only) on the 49 images, from its model card.
-PREVIOUS = {"sAP10": 22.4, "LAP": 29.3, "FH": 0.711}  # the 7-epoch model shipped before (MODEL_CARD.md)
+# The previous default model on the 49 images, from its model card.
+PREVIOUS = {"sAP10": 26.4, "LAP": 34.3, "FH": 0.716}  # the 14-epoch model shipped before (MODEL_CARD.md)
 
 
 def test_default_model_is_packaged_and_small():
@@ -42,7 +42,7 @@ def test_detect_without_a_model_uses_the_default():
     full = tplsd.detect(EXAMPLES / "room.png", threshold=0.01)
     rep = M.evaluate([{"filename": "room.png", "lines": full.lines, "scores": full.scores}], example_gt(),
                      metrics=("sap",))
-    assert rep["sAP10"] > 31, rep["sAP10"]  # 33.6 when the model was made (the 7-epoch one: 39.7)
+    assert rep["sAP10"] > 44, rep["sAP10"]  # 47.5 when the model was made (the 14-epoch one: 33.6)
 
 
 def test_cli_detect_without_model(tmp_path, capsys):
@@ -80,7 +80,7 @@ def test_default_model_beats_lsd_and_the_previous_default_on_real_images(shared)
         rep[name] = {k: r[k] for k in ("sAP10", "LAP", "FH")}
     assert all(rep["ours"][k] > rep["lsd"][k] for k in ("sAP10", "LAP", "FH")), rep
     assert all(rep["ours"][k] > PREVIOUS[k] for k in ("sAP10", "LAP", "FH")), rep
-    band = {"sAP10": 25.0, "LAP": 33.0, "FH": 0.711}  # measured: 26.4 / 34.3 / 0.716 (MODEL_CARD.md)
+    band = {"sAP10": 27.5, "LAP": 35.0, "FH": 0.720}  # measured: 28.8 / 36.3 / 0.726 (MODEL_CARD.md)
     assert all(rep["ours"][k] > band[k] for k in ("sAP10", "LAP", "FH")), rep
 
 

@@ -3,6 +3,7 @@ labels, trains in stages, resumes and exports in one command."""
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from tplsd.cli import main
 torch = require("torch")
 
 from tplsd.train.data import Augment, LineDataset, MixDataset, SynthDataset, make_sample  # noqa: E402
-from tplsd.train.recipe import load_recipe, split_by_name  # noqa: E402
+from tplsd.train.recipe import load_recipe, split_by_name, stage_config  # noqa: E402
 
 
 @pytest.fixture()
@@ -165,4 +166,8 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     # the bundled recipe parses and names only known settings
     r = load_recipe("default", shared=str(shared), out="o", labels_train="t.json", labels_val="v.json")
     assert r["stage"][0]["config"]["model"]["name"] == "mobile"
+    # each stage is a full config; the second starts from the first one's weights
+    cfgs = [stage_config(r, k, Path("o")) for k in range(len(r["stage"]))]
+    assert [c["model"]["name"] for c in cfgs] == ["mobile", "mobile"]
+    assert cfgs[1]["model"]["init"] == str(Path("o") / "photos" / "last.pt")
     assert main(["train", "--recipe", "default", "--config", "tiny"]) == 2
