@@ -1,5 +1,6 @@
-//! Decoding speed: one image at 256, 320 and 512 map sizes (also with `snap`, `extend`, `trim`
-//! and `merge` at the packaged default model's 3, 0.5, 0.5 and 1.5), and a batch of 64 with rayon.
+//! Decoding speed: one image at 256, 320 and 512 map sizes (also with every refinement on:
+//! `refine` with snap_px 3, extend_min_line 0.5, trim_min_line 0.5 and merge_px 1.5), and a batch
+//! of 64 with rayon.
 //! Maps mimic a model's output: mostly near zero, with a few thousand local peaks.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
