@@ -36,6 +36,28 @@ def _decoder_flags(args: argparse.Namespace) -> dict:
     return out
 
 
+# The flags of the refine group, one per field: (field, metavar, what it does, default).
+_REFINE_FLAGS = (
+    ("snap_px", "D", "move segments sideways onto the line map's ridge, at most D map pixels", "0 = off"),
+    ("extend_min_line", "V", "grow segment ends along the line map's ridge while it stays above the line-map value V",
+     "0 = off"),
+    ("trim_min_line", "V", "pull back segment ends that run past the line map's ridge (above the line-map value V)",
+     "0 = off"),
+    ("merge_px", "D", "merge segments lying along a better one (ends within D map pixels of it or of its line), "
+                      "which grows to cover both and ranks higher", "0 = off"),
+    ("merge_weight", "W", "how much each merged segment raises the score, in [0, 1]", "0.2"),
+)
+
+
+def _add_refine_flags(p: argparse.ArgumentParser, stored: bool) -> None:
+    """``--snap-px`` ... on ``p``: for detect overrides of the spec, for export (``stored``) the
+    values written into it, which --calibrate decodes with too."""
+    for field, metavar, what, default in _REFINE_FLAGS:
+        text = (f"refine.{field} stored in the spec, also used by --calibrate: {what} (default {default})" if stored
+                else f"refine: {what}{', 0 = off' if default == '0 = off' else ''} (default: the spec's)")
+        p.add_argument("--" + field.replace("_", "-"), type=_number, metavar=metavar, help=text)
+
+
 def _expand(inputs: Sequence[str], recursive: bool = False) -> List[Path]:
     """Files as given; directories as their image files, sorted (``recursive``: in subfolders too)."""
     out: List[Path] = []
@@ -391,7 +413,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if not _need_torch("export"):
         return 2
     from .train.export import export_onnx
-    from .train.trainer import _merge, load_checkpoint
+    from .codec import _over
+    from .train.trainer import load_checkpoint
 
     try:
         model, cfg = load_checkpoint(args.checkpoint)
@@ -399,11 +422,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
         print(f"tplsd export: {e}", file=sys.stderr)
         return 2
     refine = {k: v for k, v in _decoder_flags(args).items() if k != "threshold"}
-    try:  # calibrate with the decoding the spec will hold
-        _merge(cfg["decode"], {k: v for k, v in refine.items() if k in cfg["decode"]}, "tplsd export")
-    except ValueError as e:
-        print(f"tplsd export: {e}", file=sys.stderr)
-        return 2
+    cfg["decode"] = _over(cfg["decode"], refine)  # calibrate with the decoding the spec will hold
     threshold = args.threshold
     if args.calibrate:
         from .train.trainer import calibrate_threshold
@@ -462,20 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                     "(default: the spec's)")
     d.add_argument("--dedupe", type=_number, metavar="D", help="drop segments whose endpoints both lie within D map "
                                                              "pixels of a better one, 0 = off (default: the spec's)")
-    d.add_argument("--snap-px", type=_number, metavar="D", help="refine: move segments sideways onto the line map's "
-                                                              "ridge, at most D map pixels, 0 = off (default: the spec's)")
-    d.add_argument("--extend-min-line", type=_number, metavar="V", help="refine: grow segment ends along the line map's "
-                                                                      "ridge while it stays above the line-map value V, "
-                                                                      "0 = off (default: the spec's)")
-    d.add_argument("--trim-min-line", type=_number, metavar="V", help="refine: pull back segment ends that run past the "
-                                                                    "line map's ridge (above the line-map value V), "
-                                                                    "0 = off (default: the spec's)")
-    d.add_argument("--merge-px", type=_number, metavar="D", help="refine: merge segments lying along a better one (ends "
-                                                               "within D map pixels of it or of its line), which grows "
-                                                               "to cover both and ranks higher, 0 = off (default: the "
-                                                               "spec's)")
-    d.add_argument("--merge-weight", type=_number, metavar="W", help="refine: how much each merged segment raises the "
-                                                                   "score, in [0, 1] (default: the spec's)")
+    _add_refine_flags(d, stored=False)
     d.add_argument("--json", metavar="OUT.json", help="write [{filename, width, height, lines, scores}] "
                                                        "(the format tplsd eval reads; filename: the file's name)")
     d.add_argument("--draw", metavar="OUT_DIR", help="write an overlay OUT_DIR/<stem>.png per image")
@@ -559,22 +565,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--min-length", type=_number, help="default minimum length (map pixels) stored in the spec")
     x.add_argument("--dedupe", type=_number, help="default dedupe distance (map pixels) stored in the spec, also used by "
                                                 "--calibrate: drop segments lying on a better one (default 0 = off)")
-    x.add_argument("--snap-px", type=_number, metavar="D", help="refine.snap_px stored in the spec, also used by "
-                                                              "--calibrate: move segments onto the line map's ridge, "
-                                                              "at most D map pixels (default 0 = off)")
-    x.add_argument("--extend-min-line", type=_number, metavar="V", help="refine.extend_min_line stored in the spec, "
-                                                                      "also used by --calibrate: grow segment ends "
-                                                                      "along the line map's ridge above the line-map "
-                                                                      "value V (default 0 = off)")
-    x.add_argument("--trim-min-line", type=_number, metavar="V", help="refine.trim_min_line stored in the spec, also "
-                                                                    "used by --calibrate: pull back segment ends past "
-                                                                    "the line map's ridge (default 0 = off)")
-    x.add_argument("--merge-px", type=_number, metavar="D", help="refine.merge_px stored in the spec, also used by "
-                                                               "--calibrate: join segments lying along a better one, "
-                                                               "ends within D map pixels (default 0 = off)")
-    x.add_argument("--merge-weight", type=_number, metavar="W", help="refine.merge_weight stored in the spec, also used "
-                                                                   "by --calibrate: how much a merged segment raises "
-                                                                   "the score (default 0.2)")
+    _add_refine_flags(x, stored=True)
     x.add_argument("--family", help="model family name stored in the spec (default tplsd-<variant>)")
     x.add_argument("--dynamic", action="store_true", help="dynamic batch and input size in the graph "
                                                           "(the spec still names one input size)")

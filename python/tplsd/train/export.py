@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from .. import _core
+from ..codec import _over
 
 
 class _Outputs(torch.nn.Module):
@@ -33,9 +34,7 @@ def model_spec(model, family: Optional[str] = None, decode: Optional[dict] = Non
     s = model.cfg.input_size
     spec.update(family=family or preset, input_name="image", input_size=[s, s])
     if decode:
-        from .trainer import _merge
-
-        _merge(spec["decode"], decode, "decode settings")  # a group (refine) given in part keeps the rest
+        spec["decode"] = _over(spec["decode"], decode)  # a group (refine) given in part keeps the rest
     return spec
 
 

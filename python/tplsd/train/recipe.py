@@ -157,12 +157,13 @@ def _finished(last: Path, cfg: Dict[str, Any]) -> bool:
 def run_export(recipe: Dict[str, Any], out_dir: Path, export: Optional[str] = None) -> Path:
     """Step 3: the last stage's weights as an ONNX model with the recipe's decoding."""
     from .export import export_onnx
-    from .trainer import _merge, calibrate_threshold, load_checkpoint
+    from ..codec import _over
+    from .trainer import calibrate_threshold, load_checkpoint
 
     ex = recipe.get("export", {})
     model, cfg = load_checkpoint(out_dir / recipe["stage"][-1]["name"] / "last.pt")
     decode = dict(ex.get("decode", {}))
-    _merge(cfg["decode"], {k: v for k, v in decode.items() if k in cfg["decode"]}, "[export.decode]")
+    cfg["decode"] = _over(cfg["decode"], {k: v for k, v in decode.items() if k in cfg["decode"]})
     if ex.get("calibrate"):
         decode["threshold"] = calibrate_threshold(model, cfg)
         print(f"calibrated threshold {decode['threshold']:.4f} (best sF10 on the validation split)", file=sys.stderr)
