@@ -94,7 +94,7 @@ val_fraction = 0.34
 [[stage]]
 name = "first"
 [stage.config.model]
-name = "mobile"
+name = "mobile-mlsd"
 input_size = 64
 encoder_init = "{{shared}}/models/mlsd/mlsd_tiny_512_fp32.pth"
 freeze_encoder_bn = true
@@ -120,7 +120,7 @@ checkpoint_every = 1
 name = "second"
 init = "previous"
 [stage.config.model]
-name = "mobile"
+name = "mobile-mlsd"
 input_size = 64
 [stage.config.data]
 train = "{{labels_train}}"
@@ -157,6 +157,15 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     assert (out / "first" / "done").exists() and (out / "second" / "done").exists()
     ckpt = torch.load(out / "first" / "last.pt", map_location="cpu", weights_only=False)
     assert ckpt["step"] == 4 and ckpt["epoch"] == 2  # 8 samples / 4 per batch x 2 epochs, the first step kept
+    # encoder_init loaded M-LSD's decoder too, and froze its batch norms with the encoder's
+    frozen = ckpt["frozen_bn"]
+    assert any(n.startswith("decoder.block13.") for n in frozen) and any(n.startswith("encoder.") for n in frozen)
+    assert not any(n.startswith(("root_head", "disp_head", "line_head")) for n in frozen)
+    from tplsd.train.models import create_model
+
+    loaded = [n for n, _ in create_model("mobile-mlsd").named_parameters() if n.startswith(("encoder.", "decoder."))]
+    slow = ckpt["optimizer"]["param_groups"][1]  # at encoder_lr_scale: what encoder_init loaded
+    assert len(slow["params"]) == len(loaded) and slow["lr"] == pytest.approx(0.3 * ckpt["optimizer"]["param_groups"][0]["lr"])
     det = tplsd.Detector(out / "model.onnx")
     assert det.spec["family"] == "toy" and det.spec["decode"]["refine"]["merge_px"] == 1.5 and det.input_size == (64, 64)
     assert det.spec["normalize"] == {"mean_std": {"mean": [0.5] * 3, "std": [0.5] * 3}}

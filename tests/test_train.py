@@ -24,7 +24,7 @@ def test_every_variant_gives_maps_at_its_stride(name):
     with torch.no_grad():
         o = m(torch.rand(2, 3, 64, 64))
     s = 64 // m.cfg.stride
-    assert m.cfg.stride == {"hg": 4, "mobile": 2}.get(name, 1)
+    assert m.cfg.stride == {"hourglass": 4, "mobile": 2}.get(m.cfg.arch, 1)
     assert {k: tuple(v.shape) for k, v in o.items()} == {"root": (2, 1, s, s), "disp": (2, 4, s, s), "line": (2, 1, s, s)}
     assert 0 < float(o["root"].min()) and float(o["root"].max()) < 1
 
@@ -92,7 +92,7 @@ def test_losses():
     assert float(weighted_bce(pred, target)) > 3 * float(torch.nn.functional.binary_cross_entropy(pred, target))
 
 
-@pytest.mark.parametrize("name", ["tiny", "lite", "res34", "hg", "mobile"])
+@pytest.mark.parametrize("name", ["tiny", "lite", "res34", "hg", "mobile", "mobile-mlsd"])
 def test_exported_model_runs_from_rust_like_pytorch(name, tmp_path):
     torch.manual_seed(0)
     m = create_model(name, input_size=128).eval()
@@ -204,3 +204,79 @@ def test_mobile_encoder_loads_mlsd_tiny_and_exports_with_deformconv(mlsd_dir, tm
         bad = tmp_path / "bad.pth"
         torch.save({"backbone.features.0.0.weight": torch.zeros(1)}, bad)
         load_mobile_encoder(m, bad)
+
+
+def _mlsd_tiny(m, state):
+    """``m`` (a ``mobile-mlsd`` network) completed with M-LSD tiny's own head (``block16``: a
+    dilated 3x3, a 3x3 and a 1x1 conv, channels 7.. are its maps), for comparing with M-LSD tiny."""
+    nn = torch.nn
+    head = nn.Sequential(nn.Conv2d(64, 64, 3, 1, 5, dilation=5), nn.BatchNorm2d(64), nn.ReLU(),
+                         nn.Conv2d(64, 64, 3, 1, 1), nn.BatchNorm2d(64), nn.ReLU(), nn.Conv2d(64, 16, 1))
+    names = {"0": "conv1.0", "1": "conv1.1", "3": "conv2.0", "4": "conv2.1", "6": "conv3"}
+    head.load_state_dict({k: state[f"block16.{names[k.split('.')[0]]}.{k.split('.', 1)[1]}"]
+                          for k in head.state_dict()})
+    head.eval()
+
+    def run(x):
+        with torch.no_grad():
+            y = head(m.decoder(m.encoder(x)))[:, 7:]
+            y = torch.nn.functional.interpolate(y, scale_factor=2.0, mode="bilinear", align_corners=True)
+        return torch.sigmoid(y[0, 0]).numpy(), y[0, 1:5].numpy()
+
+    return run
+
+
+@pytest.mark.parametrize("same_pad", [True, False])
+def test_mlsd_decoder_and_same_padding_reproduce_mlsd_tiny(mlsd_dir, mlsd512, same_pad):
+    """`mobile-mlsd` loads M-LSD tiny's encoder and decoder (236 tensors). With M-LSD's own head
+    on top, it is M-LSD tiny in PyTorch: on the example room its segments are the released ONNX
+    M-LSD tiny's (as ground truth: sAP10 above 70) with TensorFlow's stride-2 padding
+    (``same_pad``), and mostly missed with PyTorch's (below 20; measured 86.1 and 4.5)."""
+    from pathlib import Path
+
+    import cv2
+
+    from tplsd.train.models import load_mobile_encoder
+
+    pth = mlsd_dir / "mlsd_tiny_512_fp32.pth"
+    m = create_model("mobile-mlsd", input_size=512, same_pad=same_pad).eval()
+    assert load_mobile_encoder(m, pth) == len(m.encoder.features.state_dict()) + len(m.decoder.state_dict()) == 236
+    state = torch.load(pth, map_location="cpu", weights_only=True)
+    assert torch.equal(m.decoder.block13.conv1[0].weight, state["block13.conv1.0.weight"])
+    img = np.asarray(Image.open(Path(__file__).parents[1] / "examples" / "room.png").convert("RGB"))
+    h, w = img.shape[:2]
+    x = cv2.resize(img, (512, 512), interpolation=cv2.INTER_AREA).astype(np.float32) / 127.5 - 1
+    root, disp = _mlsd_tiny(m, state)(torch.from_numpy(x).permute(2, 0, 1)[None])
+    lines, scores = tplsd.decode(root, disp, spec="mlsd", threshold=0.1, min_length=10)
+    lines = lines * np.array([w, h, w, h], np.float32) / 256
+    ref = mlsd512.detect(img, threshold=0.1, min_length=10)
+    assert len(ref) > 30
+    rep = M.evaluate([{"filename": "room", "lines": lines, "scores": scores}],
+                     [{"filename": "room", "lines": ref.lines, "width": w, "height": h}], metrics=["sap"])
+    if same_pad:
+        assert rep["sAP10"] > 70
+    else:
+        assert rep["sAP10"] < 20
+
+
+def test_onnx_weights_load_back_where_folded_convs_have_biases(tmp_path):
+    """M-LSD's decoder convs have biases and batch norms; the exporter folds both into the conv,
+    and load_onnx_weights gives the conv the folded bias and the batch norm nothing to add."""
+    from tplsd.train.export import load_onnx_weights
+
+    torch.manual_seed(0)
+    m = create_model("mobile-mlsd", input_size=64).eval()
+    for bn in m.modules():  # statistics of its own, so that no two tensors are alike
+        if isinstance(bn, torch.nn.BatchNorm2d):
+            for t in (bn.weight.data, bn.running_var):
+                t.uniform_(0.5, 1.5)
+            for t in (bn.bias.data, bn.running_mean):
+                t.uniform_(-0.1, 0.1)
+    export_onnx(m, tmp_path / "m.onnx")
+    back = create_model("mobile-mlsd", input_size=64).eval()
+    folded = load_onnx_weights(back, tmp_path / "m.onnx")
+    assert "decoder.block13.conv1.1" in folded and torch.equal(back.decoder.block13.conv1[1].bias, torch.zeros(128))
+    x = torch.rand(1, 3, 64, 64) * 2 - 1
+    with torch.no_grad():
+        a, b = m(x), back(x)
+    assert max(float((a[k] - b[k]).abs().max()) for k in a) < 1e-4

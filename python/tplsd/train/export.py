@@ -103,10 +103,12 @@ def load_onnx_weights(model, path: os.PathLike) -> List[str]:
     mods = list(model.named_modules())
     for (conv_name, conv), (bn_name, bn) in zip(mods, mods[1:]):
         bias = named.get(f"model.{conv_name}.bias")
-        if isinstance(conv, torch.nn.Conv2d) and conv.bias is None and isinstance(bn, torch.nn.BatchNorm2d) \
-                and bias is not None:
+        if isinstance(conv, torch.nn.Conv2d) and isinstance(bn, torch.nn.BatchNorm2d) and bias is not None \
+                and f"model.{bn_name}.weight" not in named:
+            # Folded: the file's bias goes to the batch norm, or stays the conv's where it has one
+            # (M-LSD's blocks) and the batch norm adds nothing.
             new[f"{bn_name}.weight"] = torch.ones_like(bn.weight)
-            new[f"{bn_name}.bias"] = torch.from_numpy(bias.copy())
+            new[f"{bn_name}.bias"] = torch.from_numpy(bias.copy()) if conv.bias is None else torch.zeros_like(bn.bias)
             mean, var = cast(torch.Tensor, bn.running_mean), cast(torch.Tensor, bn.running_var)
             new[f"{bn_name}.running_mean"] = torch.zeros_like(mean)
             new[f"{bn_name}.running_var"] = torch.full_like(var, 1.0 - bn.eps)  # sqrt(var + eps) = 1

@@ -14,10 +14,12 @@ The published architecture (TP-LSD-Res34 at 320, ECCV 2020), from the authors' d
 Variants (:func:`create_model`): ``res34`` (heads at full resolution), ``lite`` (three decoder
 blocks, heads at half resolution, root and line maps upsampled, displacements by a stride-2
 transposed conv), ``hg`` (two-stack hourglass with 128 features and depth 4 at 512 input; heads
-and outputs at 1/4 resolution; one supervised output, no intermediate supervision), and ``tiny``,
-a compact network of our own for CPUs (narrow ResNet18-style encoder, ``lite`` heads), and
-``mobile`` (M-LSD tiny's real-image-trained MobileNetV2 encoder, a U-Net decoder, TP-LSD's heads;
-the default model). Ablation switches: ``lsb``, ``fam``, ``mcm`` (the paper's Table 2 rows);
+and outputs at 1/4 resolution; one supervised output, no intermediate supervision), ``tiny``,
+a compact network of our own for CPUs (narrow ResNet18-style encoder, ``lite`` heads),
+``mobile`` (M-LSD tiny's real-image-trained MobileNetV2 encoder, a U-Net decoder, TP-LSD's heads)
+and ``mobile-mlsd`` (the same encoder with TensorFlow's padding, as it was trained, and M-LSD
+tiny's own decoder, both loaded from its weights; only TP-LSD's heads start from scratch).
+Ablation switches: ``lsb``, ``fam``, ``mcm`` (the paper's Table 2 rows);
 PFM's alpha is a decoding setting.
 
 Outputs: ``{"root": (B, 1, h, w) in (0, 1), "disp": (B, 4, h, w) in output-map pixels,
@@ -145,6 +147,8 @@ class ModelConfig:
     stacks: int = 2  # hourglass only
     depth: int = 4  # hourglass only
     head_stride: int = 2  # mobile only: input pixels per head pixel (2 or 4; outputs are at stride 2)
+    mlsd_decoder: bool = False  # mobile only: M-LSD tiny's own decoder (blocks 12-15, loadable) instead of ours
+    same_pad: bool = False  # mobile only: TensorFlow's "SAME" padding in the encoder's stride-2 convs (M-LSD's)
 
     @property
     def stride(self) -> int:
@@ -172,25 +176,53 @@ VARIANTS: Dict[str, ModelConfig] = {
     # stride 2 measured 3x slower through ONNX Runtime (its DeformConv at 160 x 160; MODEL_CARD.md).
     "mobile": ModelConfig(widths=[], blocks=[], decoder=[64, 48], head=32, arch="mobile", full_res=False,
                           head_stride=4),
+    # The same with M-LSD tiny's decoder (64 features at stride 4), so that encoder and decoder both
+    # start from its real-image training and only TP-LSD's heads start from scratch.
+    "mobile-mlsd": ModelConfig(widths=[], blocks=[], decoder=[64], head=32, arch="mobile", full_res=False,
+                               head_stride=4, mlsd_decoder=True, same_pad=True),
 }
+
+
+class SameConv2d(nn.Conv2d):
+    """A stride-2 3x3 conv with TensorFlow's "SAME" padding on even sizes: one zero row and column
+    after the input, none before (PyTorch's padding 1 pads both sides, which shifts the output by
+    half an input pixel). Same parameters as the ``nn.Conv2d`` it is made from."""
+
+    @classmethod
+    def of(cls, conv: nn.Conv2d) -> "SameConv2d":
+        same = cls(conv.in_channels, conv.out_channels, 3, 2, 0, groups=conv.groups, bias=conv.bias is not None)
+        same.load_state_dict(conv.state_dict())
+        return same
+
+    def forward(self, x):
+        return super().forward(F.pad(x, (0, 1, 0, 1)))
 
 
 class MobileEncoder(nn.Module):
     """torchvision's MobileNetV2 ``features[0:11]`` with a 4-channel first convolution, as M-LSD
     tiny has it: RGB normalised as ``x / 127.5 - 1`` plus a channel of ones normalised the same way
     (a constant ``1 / 127.5 - 1``), which this module appends itself, so the network takes RGB.
-    Returns the skips at strides 2, 4, 8 and 16 (16, 24, 32 and 64 channels)."""
+    Returns the skips at strides 2, 4, 8 and 16 (16, 24, 32 and 64 channels).
+
+    ``same_pad``: pad the four stride-2 convs as TensorFlow does (:class:`SameConv2d`). M-LSD tiny's
+    weights were trained so; with PyTorch's padding its own maps miss most segments by pixels (the
+    ``mobile`` variant was trained that way and keeps it, so that its weights still fit)."""
 
     ONES = 1.0 / 127.5 - 1.0
     TAPS = (1, 3, 6, 10)  # the last block of each resolution
 
-    def __init__(self):
+    def __init__(self, same_pad: bool = False):
         super().__init__()
         from torchvision.models import mobilenet_v2
 
         features = mobilenet_v2(weights=None).features[:11]
         first = features[0][0]
         features[0][0] = nn.Conv2d(4, first.out_channels, 3, 2, 1, bias=False)
+        if same_pad:  # the stride-2 convs: the first one and the depthwise ones of blocks 2, 4 and 7
+            for block in (features[0], features[2].conv[1], features[4].conv[1], features[7].conv[1]):
+                if block[0].stride != (2, 2):
+                    raise AssertionError(f"expected a stride-2 conv, got {block[0]}")
+                block[0] = SameConv2d.of(block[0])
         self.features = features
         self.channels = [16, 24, 32, 64]
 
@@ -204,23 +236,70 @@ class MobileEncoder(nn.Module):
         return out
 
 
+class MlsdFuse(nn.Module):
+    """M-LSD's upsampling block (its ``BlockTypeA``): 1x1 conv-BN-ReLU on the deeper input
+    (``conv1``) and on the skip (``conv2``), the deeper one upsampled x2, concatenated skip first."""
+
+    def __init__(self, deep: int, skip: int, out: int):
+        super().__init__()
+        self.conv1 = nn.Sequential(nn.Conv2d(deep, out, 1), nn.BatchNorm2d(out), nn.ReLU(inplace=True))
+        self.conv2 = nn.Sequential(nn.Conv2d(skip, out, 1), nn.BatchNorm2d(out), nn.ReLU(inplace=True))
+
+    def forward(self, deep, skip):
+        deep = F.interpolate(self.conv1(deep), size=skip.shape[-2:], mode="bilinear", align_corners=True)
+        return torch.cat([self.conv2(skip), deep], 1)
+
+
+class MlsdRefine(nn.Module):
+    """M-LSD's refining block (its ``BlockTypeB``): a residual 3x3 conv-BN-ReLU, then 3x3 to ``out``."""
+
+    def __init__(self, cin: int, out: int):
+        super().__init__()
+        self.conv1 = nn.Sequential(nn.Conv2d(cin, cin, 3, 1, 1), nn.BatchNorm2d(cin), nn.ReLU())
+        self.conv2 = nn.Sequential(nn.Conv2d(cin, out, 3, 1, 1), nn.BatchNorm2d(out), nn.ReLU())
+
+    def forward(self, x):
+        return self.conv2(self.conv1(x) + x)
+
+
+class MlsdDecoder(nn.Module):
+    """M-LSD tiny's decoder up to its head (``block12`` ... ``block15``, the .pth's names): from
+    the encoder's strides 16 and 8 to 64 channels at stride 8, then with stride 4 to 64 channels
+    at stride 4."""
+
+    def __init__(self):
+        super().__init__()
+        self.block12, self.block13 = MlsdFuse(64, 32, 64), MlsdRefine(128, 64)
+        self.block14, self.block15 = MlsdFuse(64, 24, 32), MlsdRefine(64, 64)
+
+    def forward(self, f):
+        y = self.block13(self.block12(f[3], f[2]))
+        return self.block15(self.block14(y, f[1]))
+
+
 def load_mobile_encoder(model: "TPLSD", path) -> int:
-    """Load M-LSD tiny's encoder weights (``mlsd_tiny_512_fp32.pth``: keys ``backbone.features.*``
-    in torchvision's MobileNetV2 layout) into a ``mobile`` model; returns how many tensors were
-    loaded. Every encoder tensor must be in the file, with its shape; ``ValueError`` otherwise."""
+    """Load M-LSD tiny's weights (``mlsd_tiny_512_fp32.pth``) into a ``mobile`` model: the
+    encoder (keys ``backbone.features.*``, torchvision's MobileNetV2 layout) and, for a network
+    with ``mlsd_decoder``, the decoder (``block12`` ... ``block15``). Returns how many tensors were
+    loaded. Every tensor the model needs must be in the file, with its shape; ``ValueError``
+    otherwise."""
     state = torch.load(path, map_location="cpu", weights_only=True)
     if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
         state = state["model"]
-    features = cast(nn.Module, model.encoder.features)
-    want = features.state_dict()
-    got = {k[len("backbone.features."):]: v for k, v in state.items() if k.startswith("backbone.features.")}
-    missing = [k for k in want if k not in got]
-    wrong = [k for k in want if k in got and got[k].shape != want[k].shape]
-    if missing or wrong:
-        raise ValueError(f"{path}: not M-LSD tiny's MobileNetV2 encoder (missing {missing[:4]}, "
-                         f"shapes differ for {wrong[:4]})")
-    features.load_state_dict({k: got[k] for k in want})
-    return len(want)
+    parts = [("backbone.features.", cast(nn.Module, model.encoder.features))]
+    if model.cfg.mlsd_decoder:
+        parts.append(("", cast(nn.Module, model.decoder)))
+    loaded = 0
+    for prefix, module in parts:
+        want = module.state_dict()
+        got = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+        missing = [k for k in want if k not in got]
+        wrong = [k for k in want if k in got and got[k].shape != want[k].shape]
+        if missing or wrong:
+            raise ValueError(f"{path}: not M-LSD tiny's weights (missing {missing[:4]}, shapes differ for {wrong[:4]})")
+        module.load_state_dict({k: got[k] for k in want})
+        loaded += len(want)
+    return loaded
 
 
 class Residual(nn.Module):
@@ -280,19 +359,26 @@ class TPLSD(nn.Module):
             raise ValueError(f"model {cfg.arch}: decoder needs at least one width, got {cfg.decoder}")
         if cfg.arch == "hourglass":
             self.encoder: nn.Module = StackedHourglass(cfg.decoder[0], cfg.stacks, cfg.depth)
-            self.decoder: Optional[nn.ModuleList] = None
+            self.decoder: Optional[nn.Module] = None
             deep = cfg.decoder[0]
         elif cfg.arch == "mobile":
-            if cfg.head_stride not in (2, 4) or len(cfg.decoder) != 5 - cfg.head_stride // 2 - 1:
+            if not cfg.mlsd_decoder and (cfg.head_stride not in (2, 4) or len(cfg.decoder) != 4 - cfg.head_stride // 2):
                 raise ValueError(f"mobile: head_stride {cfg.head_stride} needs {4 - cfg.head_stride // 2} decoder widths "
                                  f"(stride 16 to {cfg.head_stride}), got {cfg.decoder}")
-            mobile = MobileEncoder()
+            mobile = MobileEncoder(cfg.same_pad)
             self.encoder, ch = mobile, mobile.channels  # strides 2, 4, 8, 16
-            blocks, deep = [], ch[3]
-            for i, width in enumerate(cfg.decoder):
-                blocks.append(DecoderBlock(deep, ch[2 - i], width))
-                deep = width
-            self.decoder = nn.ModuleList(blocks)
+            if cfg.mlsd_decoder:
+                if cfg.head_stride != 4 or cfg.decoder != [64]:
+                    raise ValueError(f"mobile with mlsd_decoder: M-LSD's decoder ends at stride 4 with 64 channels "
+                                     f"(head_stride 4, decoder [64]), got {cfg.head_stride} and {cfg.decoder}")
+                self.decoder = MlsdDecoder()
+                deep = 64
+            else:
+                blocks, deep = [], ch[3]
+                for i, width in enumerate(cfg.decoder):
+                    blocks.append(DecoderBlock(deep, ch[2 - i], width))
+                    deep = width
+                self.decoder = nn.ModuleList(blocks)
         elif cfg.arch == "unet":
             resnet = Encoder(cfg.widths, cfg.blocks, cfg.stem)
             self.encoder, ch = resnet, resnet.channels  # [stem, w1, w2, w3, w4]
@@ -325,16 +411,14 @@ class TPLSD(nn.Module):
     def forward(self, x) -> Dict[str, torch.Tensor]:
         if self.decoder is None:
             y = self.encoder(x)
-        elif self.cfg.arch == "mobile":
+        elif self.cfg.mlsd_decoder:
+            y = self.decoder(self.encoder(x))
+        else:  # U-Net blocks from the deepest feature up: MobileNetV2's strides 2-16, or the ResNet's 1-16
             f = self.encoder(x)
-            y = f[3]
-            for i, block in enumerate(self.decoder):
-                y = block(y, f[2 - i])
-        else:
-            f = self.encoder(x)
-            y = f[4]
-            for i, block in enumerate(self.decoder):
-                y = block(y, f[3 - i])
+            top = 3 if self.cfg.arch == "mobile" else 4
+            y = f[top]
+            for i, block in enumerate(cast(nn.ModuleList, self.decoder)):
+                y = block(y, f[top - 1 - i])
         line = _prob(self.line_head(y)) if self.cfg.lsb else None
         feat = torch.cat([y, torch.tanh(self.fam1(line))], 1) if self.fam1 is not None else y
         root = _prob(self.root_head(feat))

@@ -24,7 +24,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -46,7 +46,8 @@ from . import CONFIG_DIR, list_configs, read_toml  # noqa: F401  (list_configs: 
 #: Every setting and its default; a config file overrides some of them.
 DEFAULTS: Dict[str, Dict[str, Any]] = {
     # init: a checkpoint or exported ONNX file to fine-tune; encoder_init: M-LSD tiny's .pth for a
-    # `mobile` network's encoder (REFERENCE 2b), with its batch norms frozen if freeze_encoder_bn
+    # `mobile` network's encoder (and a `mobile-mlsd` one's decoder too; REFERENCE 2b), with their
+    # batch norms frozen if freeze_encoder_bn
     "model": {"name": "tiny", "input_size": 320, "options": {}, "init": "", "encoder_init": "",
               "freeze_encoder_bn": False},
     "data": {
@@ -67,7 +68,8 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
     },
     "augment": {"hflip": 0.5, "vflip": 0.5, "rot90": False, "rotate": 0.0, "scale": [1.0, 1.0], "min_length": 4.0,
                 "photometric": 0.0, "crop": 0},
-    # encoder_lr_scale: the encoder's learning rate relative to lr (a pretrained encoder learns slower)
+    # encoder_lr_scale: the learning rate of what encoder_init loaded, relative to lr (pretrained
+    # weights learn slower)
     "optim": {"lr": 1e-3, "weight_decay": 0.0, "epochs": 400, "milestones": [150, 250, 350], "gamma": 0.1,
               "batch_size": 8, "grad_clip": 0.0, "encoder_lr_scale": 1.0},
     "loss": {"root": 50.0, "disp": 1.0, "line": 20.0},
@@ -160,6 +162,12 @@ def dump_config(cfg: Dict[str, Any]) -> str:
         out += [f"{k} = {value(v)}" for k, v in table.items()]
         out.append("")
     return "\n".join(out)
+
+
+def _pretrained_prefixes(model) -> Tuple[str, ...]:
+    """The parameter-name prefixes that ``model.encoder_init`` loads: the encoder, and M-LSD's
+    decoder in a ``mobile-mlsd`` network."""
+    return ("encoder.", "decoder.") if getattr(model.cfg, "mlsd_decoder", False) else ("encoder.",)
 
 
 def build_model(cfg: Dict[str, Any]):
@@ -348,8 +356,9 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
 
     model = build_model(cfg).to(device)
     lr, enc_scale = float(cfg["optim"]["lr"]), float(cfg["optim"]["encoder_lr_scale"])
-    enc = [p for n, p in model.named_parameters() if n.startswith("encoder.")]
-    rest = [p for n, p in model.named_parameters() if not n.startswith("encoder.")]
+    pretrained = _pretrained_prefixes(model)  # what encoder_init loads: these learn at encoder_lr_scale
+    enc = [p for n, p in model.named_parameters() if n.startswith(pretrained)]
+    rest = [p for n, p in model.named_parameters() if not n.startswith(pretrained)]
     groups = [{"params": rest}] + ([{"params": enc, "lr": lr * enc_scale}] if enc_scale != 1.0 else [])
     if enc_scale == 1.0:
         groups[0]["params"] = list(model.parameters())
@@ -382,7 +391,8 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
             raise ValueError(f"model.encoder_init needs a 'mobile' network, not {cfg['model']['name']!r}")
         load_mobile_encoder(model, cfg["model"]["encoder_init"])
         if cfg["model"]["freeze_encoder_bn"]:
-            frozen += [f"encoder.{n}" for n, m in model.encoder.named_modules() if isinstance(m, torch.nn.BatchNorm2d)]
+            frozen += [n for n, m in model.named_modules()
+                       if n.startswith(pretrained) and isinstance(m, torch.nn.BatchNorm2d)]
     freeze_batchnorms(model, frozen)  # folded ones from an ONNX init: their statistics are not real
     net = model
     if world > 1:
