@@ -18,7 +18,7 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 DECODING = {"dedupe": 0.0, "refine": {"snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
                                       "merge_weight": pytest.approx(0.2)}}
 # The previous default model on the 49 images, from its model card.
-PREVIOUS = {"sAP10": 26.4, "LAP": 34.3, "FH": 0.716}  # the 14-epoch model shipped before (MODEL_CARD.md)
+PREVIOUS = {"sAP10": 28.8, "LAP": 36.3, "FH": 0.726}  # the `mobile` model shipped before (MODEL_CARD.md)
 
 
 def test_default_model_is_packaged_and_small():
@@ -42,7 +42,7 @@ def test_detect_without_a_model_uses_the_default():
     full = tplsd.detect(EXAMPLES / "room.png", threshold=0.01)
     rep = M.evaluate([{"filename": "room.png", "lines": full.lines, "scores": full.scores}], example_gt(),
                      metrics=("sap",))
-    assert rep["sAP10"] > 44, rep["sAP10"]  # 47.5 when the model was made (the 14-epoch one: 33.6)
+    assert rep["sAP10"] > 48, rep["sAP10"]  # 51.3 when the model was made (the previous one: 47.5)
 
 
 def test_cli_detect_without_model(tmp_path, capsys):
@@ -80,7 +80,7 @@ def test_default_model_beats_lsd_and_the_previous_default_on_real_images(shared)
         rep[name] = {k: r[k] for k in ("sAP10", "LAP", "FH")}
     assert all(rep["ours"][k] > rep["lsd"][k] for k in ("sAP10", "LAP", "FH")), rep
     assert all(rep["ours"][k] > PREVIOUS[k] for k in ("sAP10", "LAP", "FH")), rep
-    band = {"sAP10": 27.5, "LAP": 35.0, "FH": 0.720}  # measured: 28.8 / 36.3 / 0.726 (MODEL_CARD.md)
+    band = {"sAP10": 29.5, "LAP": 37.5, "FH": 0.729}  # measured: 30.5 / 38.6 / 0.733 (MODEL_CARD.md)
     assert all(rep["ours"][k] > band[k] for k in ("sAP10", "LAP", "FH")), rep
 
 

@@ -174,9 +174,8 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     assert n_train + n_val == 6 and n_val >= 1
     # the bundled recipe parses and names only known settings
     r = load_recipe("default", shared=str(shared), out="o", labels_train="t.json", labels_val="v.json")
-    assert r["stage"][0]["config"]["model"]["name"] == "mobile"
-    # each stage is a full config; the second starts from the first one's weights
+    # each stage is a full config (the toy recipe above covers a stage started from the previous one)
     cfgs = [stage_config(r, k, Path("o")) for k in range(len(r["stage"]))]
-    assert [c["model"]["name"] for c in cfgs] == ["mobile", "mobile"]
-    assert cfgs[1]["model"]["init"] == str(Path("o") / "photos" / "last.pt")
+    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd"]
+    assert cfgs[0]["model"]["encoder_init"] == str(Path(shared) / "models" / "mlsd" / "mlsd_tiny_512_fp32.pth")
     assert main(["train", "--recipe", "default", "--config", "tiny"]) == 2

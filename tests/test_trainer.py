@@ -321,12 +321,12 @@ def test_init_from_an_exported_onnx_file(tmp_path):
 
 
 def test_the_packaged_model_loads_for_fine_tuning():
-    """The default model's ONNX file rebuilds the mobile network exactly (its maps as the detector's)."""
+    """The default model's ONNX file rebuilds its network (MODEL_CARD.md) exactly: its maps are the detector's."""
     from tplsd.train.export import load_onnx_weights
     from tplsd.train.models import create_model
 
     det = tplsd.Detector(tplsd.default_model_path())
-    model = create_model("mobile", input_size=320)
+    model = create_model("mobile-mlsd", input_size=320)
     load_onnx_weights(model, tplsd.default_model_path())
     img = (np.random.default_rng(1).random((240, 300, 3)) * 255).astype(np.uint8)
     with torch.no_grad():
