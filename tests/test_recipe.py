@@ -122,6 +122,9 @@ init = "previous"
 [stage.config.model]
 name = "mobile-mlsd"
 input_size = 64
+[stage.config.distill]
+teacher = "{{shared}}/models/mlsd/mlsd_tiny_512_fp32.pth"
+scale = 1.5
 [stage.config.data]
 train = "{{labels_train}}"
 train_images = "{{photos}}"
@@ -131,6 +134,7 @@ epochs = 1
 batch_size = 2
 [stage.config.run]
 workers = 0
+log_every = 1
 
 [export]
 family = "toy"
@@ -166,6 +170,12 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     loaded = [n for n, _ in create_model("mobile-mlsd").named_parameters() if n.startswith(("encoder.", "decoder."))]
     slow = ckpt["optimizer"]["param_groups"][1]  # at encoder_lr_scale: what encoder_init loaded
     assert len(slow["params"]) == len(loaded) and slow["lr"] == pytest.approx(0.3 * ckpt["optimizer"]["param_groups"][0]["lr"])
+    # the second stage learnt from M-LSD tiny's maps beside the labels: both terms are in its loss
+    logged = [json.loads(line) for line in (out / "second" / "log.jsonl").read_text().splitlines()]
+    steps = [r for r in logged if r["kind"] == "train"]
+    assert steps and all(r["distill_root"] > 0 and r["distill_disp"] >= 0 for r in steps)
+    assert all(r["total"] == pytest.approx(50 * r["root"] + r["disp"] + 20 * r["line"] + r["distill"], rel=1e-4)
+               for r in steps)
     det = tplsd.Detector(out / "model.onnx")
     assert det.spec["family"] == "toy" and det.spec["decode"]["refine"]["merge_px"] == 1.5 and det.input_size == (64, 64)
     assert det.spec["normalize"] == {"mean_std": {"mean": [0.5] * 3, "std": [0.5] * 3}}

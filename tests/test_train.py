@@ -206,57 +206,93 @@ def test_mobile_encoder_loads_mlsd_tiny_and_exports_with_deformconv(mlsd_dir, tm
         load_mobile_encoder(m, bad)
 
 
-def _mlsd_tiny(m, state):
-    """``m`` (a ``mobile-mlsd`` network) completed with M-LSD tiny's own head (``block16``: a
-    dilated 3x3, a 3x3 and a 1x1 conv, channels 7.. are its maps), for comparing with M-LSD tiny."""
-    nn = torch.nn
-    head = nn.Sequential(nn.Conv2d(64, 64, 3, 1, 5, dilation=5), nn.BatchNorm2d(64), nn.ReLU(),
-                         nn.Conv2d(64, 64, 3, 1, 1), nn.BatchNorm2d(64), nn.ReLU(), nn.Conv2d(64, 16, 1))
-    names = {"0": "conv1.0", "1": "conv1.1", "3": "conv2.0", "4": "conv2.1", "6": "conv3"}
-    head.load_state_dict({k: state[f"block16.{names[k.split('.')[0]]}.{k.split('.', 1)[1]}"]
-                          for k in head.state_dict()})
-    head.eval()
+def _room(size):
+    from pathlib import Path
 
-    def run(x):
-        with torch.no_grad():
-            y = head(m.decoder(m.encoder(x)))[:, 7:]
-            y = torch.nn.functional.interpolate(y, scale_factor=2.0, mode="bilinear", align_corners=True)
-        return torch.sigmoid(y[0, 0]).numpy(), y[0, 1:5].numpy()
+    img = np.asarray(Image.open(Path(__file__).parents[1] / "examples" / "room.png").convert("RGB"))
+    return img, torch.from_numpy(tplsd._core.preprocess(img, "mobile", (size, size)))
 
-    return run
+
+def _against_mlsd512(img, root, disp, mlsd512):
+    """sAP10 of the segments decoded from M-LSD-style maps against the released M-LSD tiny 512's."""
+    h, w = img.shape[:2]
+    lines, scores = tplsd.decode(root, disp, spec="mlsd", threshold=0.1, min_length=10)
+    lines = lines * np.array([w, h, w, h], np.float32) / root.shape[-1]
+    ref = mlsd512.detect(img, threshold=0.1, min_length=10)
+    assert len(ref) > 30
+    return M.evaluate([{"filename": "room", "lines": lines, "scores": scores}],
+                      [{"filename": "room", "lines": ref.lines, "width": w, "height": h}], metrics=["sap"])["sAP10"]
 
 
 @pytest.mark.parametrize("same_pad", [True, False])
-def test_mlsd_decoder_and_same_padding_reproduce_mlsd_tiny(mlsd_dir, mlsd512, same_pad):
-    """`mobile-mlsd` loads M-LSD tiny's encoder and decoder (236 tensors). With M-LSD's own head
-    on top, it is M-LSD tiny in PyTorch: on the example room its segments are the released ONNX
-    M-LSD tiny's (as ground truth: sAP10 above 70) with TensorFlow's stride-2 padding
-    (``same_pad``), and mostly missed with PyTorch's (below 20; measured 86.1 and 4.5)."""
-    from pathlib import Path
-
-    import cv2
-
-    from tplsd.train.models import load_mobile_encoder
+def test_mlsd_tiny_in_pytorch_is_the_released_mlsd_tiny(mlsd_dir, mlsd512, same_pad, tmp_path):
+    """MlsdTiny (all 252 tensors of the .pth) is M-LSD tiny in PyTorch: on the example room its
+    segments are the released ONNX M-LSD tiny 512's (as ground truth: sAP10 above 70) with
+    TensorFlow's stride-2 padding, and mostly missed with PyTorch's (below 20; measured 86.1 and
+    4.5). `mobile-mlsd` loads the same encoder and decoder (236 tensors), so its features are
+    MlsdTiny's."""
+    from tplsd.train.models import MlsdTiny, MobileEncoder, load_mobile_encoder
 
     pth = mlsd_dir / "mlsd_tiny_512_fp32.pth"
+    tiny = MlsdTiny.load(pth)
+    if not same_pad:  # the same weights in PyTorch's symmetric padding
+        plain = MobileEncoder(same_pad=False)
+        plain.load_state_dict(tiny.backbone.state_dict())
+        tiny.backbone = plain.eval()
+    img, x = _room(512)
+    with torch.no_grad():
+        maps = tiny(x)
+    sap10 = _against_mlsd512(img, maps["root"][0, 0].numpy(), maps["disp"][0].numpy(), mlsd512)
+    assert sap10 > 70 if same_pad else sap10 < 20
     m = create_model("mobile-mlsd", input_size=512, same_pad=same_pad).eval()
     assert load_mobile_encoder(m, pth) == len(m.encoder.features.state_dict()) + len(m.decoder.state_dict()) == 236
-    state = torch.load(pth, map_location="cpu", weights_only=True)
-    assert torch.equal(m.decoder.block13.conv1[0].weight, state["block13.conv1.0.weight"])
-    img = np.asarray(Image.open(Path(__file__).parents[1] / "examples" / "room.png").convert("RGB"))
-    h, w = img.shape[:2]
-    x = cv2.resize(img, (512, 512), interpolation=cv2.INTER_AREA).astype(np.float32) / 127.5 - 1
-    root, disp = _mlsd_tiny(m, state)(torch.from_numpy(x).permute(2, 0, 1)[None])
-    lines, scores = tplsd.decode(root, disp, spec="mlsd", threshold=0.1, min_length=10)
-    lines = lines * np.array([w, h, w, h], np.float32) / 256
-    ref = mlsd512.detect(img, threshold=0.1, min_length=10)
-    assert len(ref) > 30
-    rep = M.evaluate([{"filename": "room", "lines": lines, "scores": scores}],
-                     [{"filename": "room", "lines": ref.lines, "width": w, "height": h}], metrics=["sap"])
-    if same_pad:
-        assert rep["sAP10"] > 70
-    else:
-        assert rep["sAP10"] < 20
+    with torch.no_grad():
+        assert torch.allclose(m.decoder(m.encoder(x)), tiny.decoder(tiny.backbone(x)), atol=1e-5)
+    headless = {k: v for k, v in torch.load(pth, map_location="cpu", weights_only=True).items() if "block16" not in k}
+    torch.save(headless, tmp_path / "headless.pth")
+    with pytest.raises(ValueError, match="headless.pth: not M-LSD tiny's weights"):
+        MlsdTiny.load(tmp_path / "headless.pth")
+
+
+def test_mlsd_tiny_teaches_at_a_scale_in_the_students_map_pixels(mlsd_dir, mlsd512):
+    """MlsdTiny.maps reads a 256 x 256 input at 2x (what M-LSD tiny 512 sees) and returns maps at
+    128 x 128 with displacements in those map pixels, endpoints in canonical order: the room's
+    segments decoded from them are close to the released M-LSD tiny 512's (sAP10 above 50,
+    measured 58.6), closer than from its plain reading at 256 (45.9)."""
+    from tplsd.train.models import MlsdTiny
+
+    tiny = MlsdTiny.load(mlsd_dir / "mlsd_tiny_512_fp32.pth")
+    img, x = _room(256)
+    with torch.no_grad():
+        up, plain = tiny.maps(x, 2.0), tiny.maps(x)
+    assert up["root"].shape == (1, 1, 128, 128) and up["disp"].shape == (1, 4, 128, 128)
+    for maps in (up, plain):
+        d = maps["disp"][0]
+        assert bool(((d[0] < d[2]) | ((d[0] == d[2]) & (d[1] <= d[3]))).all())  # start left-most, or upper
+    at2 = _against_mlsd512(img, up["root"][0, 0].numpy(), up["disp"][0].numpy(), mlsd512)
+    at1 = _against_mlsd512(img, plain["root"][0, 0].numpy(), plain["disp"][0].numpy(), mlsd512)
+    assert at2 > 50 and at2 > at1 + 10, (at2, at1)  # measured 58.6 and 45.9
+
+
+def test_distill_loss_compares_displacements_only_where_the_teacher_sees_a_root():
+    from tplsd.train.losses import distill_loss, weighted_bce
+
+    torch.manual_seed(0)
+    root = torch.zeros(2, 1, 16, 16)
+    root[:, :, 8, 8] = 0.9
+    teacher = {"root": root, "disp": torch.randn(2, 4, 16, 16)}
+    student = {"root": torch.rand(2, 1, 16, 16).clamp(0.01, 0.99), "disp": teacher["disp"].clone()}
+    parts = distill_loss(student, teacher, min_score=0.1, w_root=50.0, w_disp=2.0)
+    assert float(parts["distill_disp"]) == 0.0
+    assert float(parts["distill_root"]) == pytest.approx(float(weighted_bce(student["root"], root)))
+    far = dict(student, disp=student["disp"].clone())
+    far["disp"][:, :, :5] += 10.0  # rows 0-4: more than a pixel from the teacher's root at (8, 8)
+    assert float(distill_loss(far, teacher)["distill_disp"]) == 0.0
+    near = dict(student, disp=student["disp"].clone())
+    near["disp"][:, :, 7:10, 7:10] += 1.0  # the 3x3 around it
+    p = distill_loss(near, teacher, w_root=50.0, w_disp=2.0)
+    assert float(p["distill_disp"]) == pytest.approx(0.5)  # smooth L1 of 1.0, over the 3x3 windows
+    assert float(p["distill"]) == pytest.approx(50 * float(p["distill_root"]) + 2 * 0.5)
 
 
 def test_onnx_weights_load_back_where_folded_convs_have_biases(tmp_path):

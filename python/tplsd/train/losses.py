@@ -42,3 +42,17 @@ def tplsd_loss(out: Dict[str, torch.Tensor], targets: Dict[str, torch.Tensor], w
     }
     parts["total"] = w_root * parts["root"] + w_disp * parts["disp"] + w_line * parts["line"]
     return parts
+
+
+def distill_loss(out: Dict[str, torch.Tensor], teacher: Dict[str, torch.Tensor], min_score: float = 0.1,
+                 w_root: float = 50.0, w_disp: float = 1.0) -> Dict[str, torch.Tensor]:
+    """Map-for-map distillation from a teacher with the same tri-point maps (:class:`MlsdTiny`):
+    the root map against the teacher's as a soft target (the weighted BCE of the labels), the
+    displacements by smooth L1 wherever the teacher's root map, max-pooled 3x3, reaches
+    ``min_score`` (where it places a segment's midpoint, its displacements mean something)."""
+    t_root = teacher["root"].float()
+    mask = (F.max_pool2d(t_root, 3, 1, 1) >= min_score).float()
+    parts = {"distill_root": weighted_bce(out["root"], t_root),
+             "distill_disp": displacement_loss(out["disp"], teacher["disp"].float(), mask)}
+    parts["distill"] = w_root * parts["distill_root"] + w_disp * parts["distill_disp"]
+    return parts

@@ -29,7 +29,7 @@ Outputs: ``{"root": (B, 1, h, w) in (0, 1), "disp": (B, 4, h, w) in output-map p
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Dict, List, Optional, cast
+from typing import Dict, List, Optional, Tuple, cast
 
 import torch
 import torch.nn as nn
@@ -184,18 +184,24 @@ VARIANTS: Dict[str, ModelConfig] = {
 
 
 class SameConv2d(nn.Conv2d):
-    """A stride-2 3x3 conv with TensorFlow's "SAME" padding on even sizes: one zero row and column
-    after the input, none before (PyTorch's padding 1 pads both sides, which shifts the output by
-    half an input pixel). Same parameters as the ``nn.Conv2d`` it is made from."""
+    """A strided conv with TensorFlow's "SAME" padding on sizes divisible by its stride: of the
+    ``kernel - stride`` zero rows (and columns) it needs, the extra one goes after the input (a
+    3x3 stride-2 conv: one after, none before; PyTorch's padding 1 pads both sides, which shifts
+    the output by half an input pixel). Same parameters as the ``nn.Conv2d`` it is made from."""
 
     @classmethod
     def of(cls, conv: nn.Conv2d) -> "SameConv2d":
-        same = cls(conv.in_channels, conv.out_channels, 3, 2, 0, groups=conv.groups, bias=conv.bias is not None)
+        same = cls(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, 0, conv.dilation,
+                   groups=conv.groups, bias=conv.bias is not None)
         same.load_state_dict(conv.state_dict())
         return same
 
     def forward(self, x):
-        return super().forward(F.pad(x, (0, 1, 0, 1)))
+        pad = []
+        for k, st in zip(reversed(self.kernel_size), reversed(self.stride)):  # F.pad: last dimension first
+            total = max(k - st, 0)
+            pad += [total // 2, total - total // 2]
+        return super().forward(F.pad(x, pad))
 
 
 class MobileEncoder(nn.Module):
@@ -264,33 +270,115 @@ class MlsdRefine(nn.Module):
 
 class MlsdDecoder(nn.Module):
     """M-LSD tiny's decoder up to its head (``block12`` ... ``block15``, the .pth's names): from
-    the encoder's strides 16 and 8 to 64 channels at stride 8, then with stride 4 to 64 channels
-    at stride 4."""
+    the encoder's strides 16 and 8 to 64 channels at stride 8, then with stride 4 to
+    :attr:`channels` at stride 4."""
+
+    channels = 64
 
     def __init__(self):
         super().__init__()
         self.block12, self.block13 = MlsdFuse(64, 32, 64), MlsdRefine(128, 64)
-        self.block14, self.block15 = MlsdFuse(64, 24, 32), MlsdRefine(64, 64)
+        self.block14, self.block15 = MlsdFuse(64, 24, 32), MlsdRefine(64, self.channels)
 
     def forward(self, f):
         y = self.block13(self.block12(f[3], f[2]))
         return self.block15(self.block14(y, f[1]))
 
 
-def load_mobile_encoder(model: "TPLSD", path) -> int:
-    """Load M-LSD tiny's weights (``mlsd_tiny_512_fp32.pth``) into a ``mobile`` model: the
-    encoder (keys ``backbone.features.*``, torchvision's MobileNetV2 layout) and, for a network
-    with ``mlsd_decoder``, the decoder (``block12`` ... ``block15``). Returns how many tensors were
-    loaded. Every tensor the model needs must be in the file, with its shape; ``ValueError``
-    otherwise."""
+class MlsdTiny(nn.Module):
+    """M-LSD tiny in PyTorch, from ``mlsd_tiny_512_fp32.pth`` (:meth:`load`): the encoder with
+    TensorFlow's padding, M-LSD's decoder and its head (``block16``: a dilated 3x3, a 3x3 and a
+    1x1 conv), upsampled x2 as M-LSD does. Takes what a ``mobile`` network takes (RGB,
+    ``x / 127.5 - 1``) and returns its centre map (probabilities) as ``root`` and its four
+    displacement maps as ``disp``, at half the input size in map pixels: the tri-point maps of
+    :class:`TPLSD`, which is what lets it teach a ``mobile`` network map for map (``[distill]``)."""
+
+    def __init__(self):
+        super().__init__()
+        self.backbone = MobileEncoder(same_pad=True)
+        self.decoder = MlsdDecoder()
+        self.head = nn.Module()
+        self.head.conv1 = nn.Sequential(nn.Conv2d(64, 64, 3, 1, 5, dilation=5), nn.BatchNorm2d(64), nn.ReLU())
+        self.head.conv2 = nn.Sequential(nn.Conv2d(64, 64, 3, 1, 1), nn.BatchNorm2d(64), nn.ReLU())
+        self.head.conv3 = nn.Conv2d(64, 16, 1)
+
+    @classmethod
+    def load(cls, path) -> "MlsdTiny":
+        """M-LSD tiny with every tensor of ``path``, frozen and in eval mode; ``ValueError`` if
+        the file is not M-LSD tiny's."""
+        def ours(key: str) -> str:  # the file's names: backbone.*, block12-15.* (decoder), block16.* (head)
+            if key.startswith("block16."):
+                return "head." + key[len("block16."):]
+            return key if key.startswith("backbone.") else "decoder." + key
+
+        renamed = {ours(k): v for k, v in _read_state(path).items()}
+        m = cls()
+        try:
+            m.load_state_dict(renamed)
+        except RuntimeError as e:
+            raise ValueError(f"{path}: not M-LSD tiny's weights: {str(e)[:500]}") from None
+        for p in m.parameters():
+            p.requires_grad_(False)
+        return m.eval()
+
+    def train(self, mode: bool = True) -> "MlsdTiny":  # a teacher: its batch norms never re-estimate
+        return super().train(False)
+
+    def forward(self, x) -> Dict[str, torch.Tensor]:
+        h = self.head
+        y = h.conv3(h.conv2(h.conv1(self.decoder(self.backbone(x)))))[:, 7:12]
+        y = F.interpolate(y, scale_factor=2.0, mode="bilinear", align_corners=True)
+        return {"root": torch.sigmoid(y[:, :1]), "disp": y[:, 1:5]}
+
+    def maps(self, x, scale: float = 1.0) -> Dict[str, torch.Tensor]:
+        """Its maps for the batch ``x`` as a student at stride 2 would have them: run on ``x``
+        resized by ``scale`` (M-LSD tiny was trained at 512, and a 320 image is better read at
+        1.6x: on the photos' validation split, sAP10 56.2 against 48.4 at 1x), resampled to half
+        ``x``'s size, the displacements in its map pixels and in the canonical endpoint order
+        of :func:`tplsd.encode`'s targets (start left-most; if level, the upper one)."""
+        h, w = x.shape[-2:]
+        if scale != 1.0:  # its encoder needs sizes divisible by 16
+            size = (max(16, round(h * scale / 16) * 16), max(16, round(w * scale / 16) * 16))
+            out = self(F.interpolate(x, size=size, mode="bilinear", align_corners=False))
+            root = F.interpolate(out["root"], size=(h // 2, w // 2), mode="bilinear", align_corners=False)
+            disp = F.interpolate(out["disp"], size=(h // 2, w // 2), mode="bilinear", align_corners=False)
+            disp = disp / torch.tensor([size[1] / w, size[0] / h] * 2, device=x.device).view(1, 4, 1, 1)
+        else:
+            out = self(x)
+            root, disp = out["root"], out["disp"]
+        start, end = disp[:, :2], disp[:, 2:]
+        swap = (end[:, :1] < start[:, :1]) | ((end[:, :1] == start[:, :1]) & (end[:, 1:] < start[:, 1:]))
+        disp = torch.where(swap, torch.cat([end, start], 1), disp)
+        return {"root": root, "disp": disp}
+
+
+def _read_state(path) -> Dict[str, torch.Tensor]:
     state = torch.load(path, map_location="cpu", weights_only=True)
     if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
         state = state["model"]
-    parts = [("backbone.features.", cast(nn.Module, model.encoder.features))]
+    return state
+
+
+def pretrained_parts(model: "TPLSD") -> List[Tuple[str, str, nn.Module]]:
+    """What ``model.encoder_init`` loads from M-LSD tiny's .pth into a ``mobile`` network, as
+    (parameter-name prefix in the model, key prefix in the file, module): the encoder, and for a
+    network with ``mlsd_decoder`` the decoder too. The trainer gives these the encoder's learning
+    rate and batch-norm freezing."""
+    parts = [("encoder.features.", "backbone.features.", cast(nn.Module, model.encoder.features))]
     if model.cfg.mlsd_decoder:
-        parts.append(("", cast(nn.Module, model.decoder)))
+        parts.append(("decoder.", "", cast(nn.Module, model.decoder)))
+    return parts
+
+
+def load_mobile_encoder(model: "TPLSD", path) -> int:
+    """Load M-LSD tiny's weights (``mlsd_tiny_512_fp32.pth``) into a ``mobile`` model: the parts
+    of :func:`pretrained_parts` (the encoder, keys ``backbone.features.*`` in torchvision's
+    MobileNetV2 layout, and for ``mlsd_decoder`` the decoder, ``block12`` ... ``block15``).
+    Returns how many tensors were loaded. Every tensor the model needs must be in the file, with
+    its shape; ``ValueError`` otherwise."""
+    state = _read_state(path)
     loaded = 0
-    for prefix, module in parts:
+    for _, prefix, module in pretrained_parts(model):
         want = module.state_dict()
         got = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
         missing = [k for k in want if k not in got]
@@ -372,7 +460,7 @@ class TPLSD(nn.Module):
                     raise ValueError(f"mobile with mlsd_decoder: M-LSD's decoder ends at stride 4 with 64 channels "
                                      f"(head_stride 4, decoder [64]), got {cfg.head_stride} and {cfg.decoder}")
                 self.decoder = MlsdDecoder()
-                deep = 64
+                deep = MlsdDecoder.channels
             else:
                 blocks, deep = [], ch[3]
                 for i, width in enumerate(cfg.decoder):

@@ -24,7 +24,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -33,8 +33,8 @@ from .. import metrics as M
 from ..codec import decode_batch
 from .data import Augment, EpochSampler, LineDataset, MixDataset, SynthDataset, collate
 from .export import freeze_batchnorms, load_onnx_weights
-from .losses import tplsd_loss
-from .models import create_model
+from .losses import distill_loss, tplsd_loss
+from .models import MlsdTiny, create_model, pretrained_parts
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -73,6 +73,10 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
     "optim": {"lr": 1e-3, "weight_decay": 0.0, "epochs": 400, "milestones": [150, 250, 350], "gamma": 0.1,
               "batch_size": 8, "grad_clip": 0.0, "encoder_lr_scale": 1.0},
     "loss": {"root": 50.0, "disp": 1.0, "line": 20.0},
+    # teacher: M-LSD tiny's .pth, run beside the student on the same augmented batch resized by
+    # scale (models.MlsdTiny.maps); its root and displacement maps are soft targets for the
+    # student's, added to the loss with these weights (losses.distill_loss). Needs a `mobile` network.
+    "distill": {"teacher": "", "scale": 1.0, "root": 50.0, "disp": 1.0, "min_score": 0.1},
     # tplsd.encode's settings; along_radius > 0 adds displacement targets near every segment
     "targets": {"sigma": 1.0, "window": 5, "along_radius": 0.0, "along_weight": 1.0},
     "run": {"seed": 0, "workers": 2, "threads": 0, "amp": True, "log_every": 20, "checkpoint_every": 200,
@@ -162,12 +166,6 @@ def dump_config(cfg: Dict[str, Any]) -> str:
         out += [f"{k} = {value(v)}" for k, v in table.items()]
         out.append("")
     return "\n".join(out)
-
-
-def _pretrained_prefixes(model) -> Tuple[str, ...]:
-    """The parameter-name prefixes that ``model.encoder_init`` loads: the encoder, and M-LSD's
-    decoder in a ``mobile-mlsd`` network."""
-    return ("encoder.", "decoder.") if getattr(model.cfg, "mlsd_decoder", False) else ("encoder.",)
 
 
 def build_model(cfg: Dict[str, Any]):
@@ -356,7 +354,9 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
 
     model = build_model(cfg).to(device)
     lr, enc_scale = float(cfg["optim"]["lr"]), float(cfg["optim"]["encoder_lr_scale"])
-    pretrained = _pretrained_prefixes(model)  # what encoder_init loads: these learn at encoder_lr_scale
+    # encoder_lr_scale: for the encoder of any network, and everything encoder_init loads into a `mobile` one
+    mobile = model.cfg.arch == "mobile"
+    pretrained = tuple(prefix for prefix, _, _ in pretrained_parts(model)) if mobile else ("encoder.",)
     enc = [p for n, p in model.named_parameters() if n.startswith(pretrained)]
     rest = [p for n, p in model.named_parameters() if not n.startswith(pretrained)]
     groups = [{"params": rest}] + ([{"params": enc, "lr": lr * enc_scale}] if enc_scale != 1.0 else [])
@@ -408,7 +408,13 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
     log = _Log(out, main)
     log.write(step, "start", {"world_size": world, "device": str(device),
                               "parameters": sum(p.numel() for p in model.parameters())})
-    w = cfg["loss"]
+    w, dist = cfg["loss"], cfg["distill"]
+    teacher = None
+    if dist["teacher"]:
+        if model.cfg.arch != "mobile":
+            raise ValueError(f"distill.teacher needs a 'mobile' network (the teacher's input and maps), "
+                             f"not {cfg['model']['name']!r}")
+        teacher = MlsdTiny.load(dist["teacher"]).to(device)
     metrics: Dict[str, Any] = {}
 
     def state(e, b):
@@ -434,6 +440,12 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
                 with torch.autocast(device.type, dtype=torch.float16, enabled=amp):
                     o = net(x)
                 parts = tplsd_loss({k: v.float() for k, v in o.items()}, tg, w["root"], w["disp"], w["line"])
+                if teacher is not None:
+                    with torch.no_grad():
+                        t_maps = teacher.maps(x, float(dist["scale"]))
+                    d = distill_loss({k: v.float() for k, v in o.items()}, t_maps, float(dist["min_score"]),
+                                     float(dist["root"]), float(dist["disp"]))
+                    parts = {**parts, **d, "total": parts["total"] + d["distill"]}
                 losses = {k: float(v.detach()) for k, v in parts.items()}
                 if not math.isfinite(losses["total"]):
                     raise FloatingPointError(f"loss is {losses['total']} at step {step}; lower optim.lr?")
