@@ -186,6 +186,10 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     r = load_recipe("default", shared=str(shared), out="o", labels_train="t.json", labels_val="v.json")
     # each stage is a full config (the toy recipe above covers a stage started from the previous one)
     cfgs = [stage_config(r, k, Path("o")) for k in range(len(r["stage"]))]
-    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd"]
-    assert cfgs[0]["model"]["encoder_init"] == str(Path(shared) / "models" / "mlsd" / "mlsd_tiny_512_fp32.pth")
+    pth = str(Path(shared) / "models" / "mlsd" / "mlsd_tiny_512_fp32.pth")
+    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd", "mobile-mlsd"]
+    assert cfgs[0]["model"]["encoder_init"] == pth and not cfgs[0]["distill"]["teacher"]
+    # the second starts from the first (not from M-LSD's weights again) and is taught by M-LSD tiny
+    assert cfgs[1]["model"]["init"] == str(Path("o") / "photos" / "last.pt") and not cfgs[1]["model"]["encoder_init"]
+    assert cfgs[1]["distill"]["teacher"] == pth
     assert main(["train", "--recipe", "default", "--config", "tiny"]) == 2
