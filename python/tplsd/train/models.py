@@ -191,8 +191,11 @@ class SameConv2d(nn.Conv2d):
 
     @classmethod
     def of(cls, conv: nn.Conv2d) -> "SameConv2d":
-        same = cls(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, 0, conv.dilation,
-                   groups=conv.groups, bias=conv.bias is not None)
+        def pair(v) -> Tuple[int, int]:
+            return int(v[0]), int(v[1])
+
+        same = cls(conv.in_channels, conv.out_channels, pair(conv.kernel_size), pair(conv.stride), 0,
+                   pair(conv.dilation), groups=conv.groups, bias=conv.bias is not None)
         same.load_state_dict(conv.state_dict())
         return same
 
