@@ -40,8 +40,10 @@ def test_validate_models_writes_every_set_and_decoding(tmp_path, model):
 
 
 def test_raw_decoding_turns_off_every_refinement_of_the_default_models_spec(model):
-    """"raw" must be TP-LSD's decoding: every setting in which the packaged spec differs from the
-    tplsd preset (but the threshold, which the script sets) is reset to the preset's value."""
+    """"raw" must be TP-LSD's decoding without refinements: every setting in which the packaged
+    spec differs from the tplsd preset is reset to the preset's value, but the threshold (which the
+    script sets) and PFM's alpha (how peaks are scored, which both decodings keep; 0 in the
+    packaged spec, MODEL_CARD.md "Decoding")."""
     sys.path.insert(0, str(SCRIPT.parent))
     try:
         from validate_models import RAW
@@ -49,7 +51,7 @@ def test_raw_decoding_turns_off_every_refinement_of_the_default_models_spec(mode
         sys.path.remove(str(SCRIPT.parent))
     spec = tplsd.Detector(model).spec["decode"]
     preset = tplsd.Detector(model, spec="tplsd").spec["decode"]
-    differ = {k for k in spec if spec[k] != preset[k] and k != "threshold"}
+    differ = {k for k in spec if spec[k] != preset[k] and k not in ("threshold", "alpha")}
     assert differ <= set(RAW), differ - set(RAW)
     assert set(RAW) == {"dedupe", "refine"}
     assert RAW["dedupe"] == preset["dedupe"]
