@@ -439,12 +439,12 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
                 tg = {k: batch[k].to(device, non_blocking=True) for k in ("root", "disp", "disp_mask", "line")}
                 with torch.autocast(device.type, dtype=torch.float16, enabled=amp):
                     o = net(x)
-                parts = tplsd_loss({k: v.float() for k, v in o.items()}, tg, w["root"], w["disp"], w["line"])
+                o = {k: v.float() for k, v in o.items()}
+                parts = tplsd_loss(o, tg, w["root"], w["disp"], w["line"])
                 if teacher is not None:
                     with torch.no_grad():
                         t_maps = teacher.maps(x, float(dist["scale"]))
-                    d = distill_loss({k: v.float() for k, v in o.items()}, t_maps, float(dist["min_score"]),
-                                     float(dist["root"]), float(dist["disp"]))
+                    d = distill_loss(o, t_maps, float(dist["min_score"]), float(dist["root"]), float(dist["disp"]))
                     parts = {**parts, **d, "total": parts["total"] + d["distill"]}
                 losses = {k: float(v.detach()) for k, v in parts.items()}
                 if not math.isfinite(losses["total"]):
