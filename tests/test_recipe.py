@@ -81,6 +81,23 @@ def test_mixture_draws_by_weight_and_repeats_after_a_resume(tmp_path):
         MixDataset([a], [-1], 5)
 
 
+def test_a_stage_is_checked_before_it_trains():
+    def cfg(*stages):
+        return stage_config({"stage": list(stages)}, len(stages) - 1, Path("o"))
+
+    with pytest.raises(ValueError, match="unknown key 'inti'"):
+        cfg({"name": "a", "inti": "previous"})
+    with pytest.raises(ValueError, match="the only init is"):
+        cfg({"name": "a"}, {"name": "b", "init": "runs/x.pt"})  # a file is model.init's
+    with pytest.raises(ValueError, match="no previous stage"):
+        cfg({"name": "a", "init": "previous"})
+    with pytest.raises(ValueError, match="unknown setting 'optim.epoch'"):
+        cfg({"name": "a"}, {"name": "b", "init": "previous", "config": {"optim": {"epoch": 3}}})
+    second = cfg({"name": "a", "config": {"optim": {"lr": 0.5}, "model": {"encoder_init": "m.pth"}}},
+                 {"name": "b", "init": "previous", "config": {"optim": {"epochs": 3}}})
+    assert second["optim"]["lr"] == 0.5 and second["optim"]["epochs"] == 3
+    assert second["model"]["init"] == str(Path("o") / "a" / "last.pt") and second["model"]["encoder_init"] == ""
+
 def _toy_recipe(tmp_path, photos, shared):
     text = f"""
 [label]
@@ -119,21 +136,16 @@ checkpoint_every = 1
 [[stage]]
 name = "second"
 init = "previous"
-[stage.config.model]
-name = "mobile-mlsd"
-input_size = 64
 [stage.config.distill]
 teacher = "{{shared}}/models/mlsd/mlsd_tiny_512_fp32.pth"
 scale = 1.5
 [stage.config.data]
-train = "{{labels_train}}"
-train_images = "{{photos}}"
 val = ""
+mix = [{{ source = "{{labels_train}}", images = "{{photos}}" }}, {{ source = "synth" }}]
 [stage.config.optim]
 epochs = 1
 batch_size = 2
 [stage.config.run]
-workers = 0
 log_every = 1
 
 [export]
@@ -170,6 +182,14 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     loaded = [n for n, _ in create_model("mobile-mlsd").named_parameters() if n.startswith(("encoder.", "decoder."))]
     slow = ckpt["optimizer"]["param_groups"][1]  # at encoder_lr_scale: what encoder_init loaded
     assert len(slow["params"]) == len(loaded) and slow["lr"] == pytest.approx(0.3 * ckpt["optimizer"]["param_groups"][0]["lr"])
+    # the second stage inherited the first's config and changed what it states
+    second = stage_config(load_recipe(str(recipe), shared=str(shared), out=str(out), labels_train="t", labels_val="v"),
+                          1, out)
+    assert second["model"]["name"] == "mobile-mlsd" and second["model"]["input_size"] == 64
+    assert second["augment"]["crop"] == 48 and second["optim"]["encoder_lr_scale"] == 0.3  # inherited
+    assert second["optim"]["epochs"] == 1 and second["run"]["checkpoint_every"] == 1 and second["run"]["log_every"] == 1
+    assert second["model"]["init"] == str(out / "first" / "last.pt") and not second["model"]["encoder_init"]
+    assert [m["source"] for m in second["data"]["mix"]] == ["t", "synth"] and not second["data"]["val"]
     # the second stage learnt from M-LSD tiny's maps beside the labels: both terms are in its loss
     logged = [json.loads(line) for line in (out / "second" / "log.jsonl").read_text().splitlines()]
     steps = [r for r in logged if r["kind"] == "train"]
@@ -189,7 +209,9 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     pth = str(Path(shared) / "models" / "mlsd" / "mlsd_tiny_512_fp32.pth")
     assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd", "mobile-mlsd"]
     assert cfgs[0]["model"]["encoder_init"] == pth and not cfgs[0]["distill"]["teacher"]
-    # the second starts from the first (not from M-LSD's weights again) and is taught by M-LSD tiny
+    # the second starts from the first (not from M-LSD's weights again), is taught by M-LSD tiny and
+    # keeps the first's data and augmentation
     assert cfgs[1]["model"]["init"] == str(Path("o") / "photos" / "last.pt") and not cfgs[1]["model"]["encoder_init"]
-    assert cfgs[1]["distill"]["teacher"] == pth
+    assert cfgs[1]["distill"]["teacher"] == pth and cfgs[1]["data"] == cfgs[0]["data"]
+    assert cfgs[1]["augment"] == cfgs[0]["augment"] and cfgs[1]["run"]["seed"] != cfgs[0]["run"]["seed"]
     assert main(["train", "--recipe", "default", "--config", "tiny"]) == 2

@@ -11,7 +11,7 @@
    trained into ``OUT/<name>``, resumed from ``OUT/<name>/last.pt`` when it exists; a stage whose
    checkpoint has reached its ``optim.epochs`` is done (raise them to train it on; a resume may
    change ``optim.epochs`` and ``optim.milestones``). A stage with ``init = "previous"`` starts
-   from the previous stage's last weights.
+   from the previous stage's last weights and inherits its config: it states what differs.
 3. ``[export]``: the last stage's ``last.pt`` exported to ``OUT/model.onnx`` (or ``--export
    PATH``) with the decoding settings of ``[export.decode]`` and, with ``calibrate = true``, the
    threshold at the best sF10 on the validation split.
@@ -101,16 +101,29 @@ def run_label(recipe: Dict[str, Any], out: Path, progress: bool = True) -> None:
 
 
 def stage_config(recipe: Dict[str, Any], k: int, out: Path) -> Dict[str, Any]:
-    """The full training config of stage ``k``."""
+    """The full training config of stage ``k``: the defaults and its ``config``; for a stage with
+    ``init = "previous"``, the previous stage's full config and its ``config`` on top, so that it
+    states only what differs (a ``data.mix`` list is replaced whole). Such a stage starts from the
+    previous stage's weights, so what ``model.encoder_init`` loaded is not loaded again."""
     from .trainer import DEFAULTS, _merge
 
     st = recipe["stage"][k]
-    cfg = copy.deepcopy(DEFAULTS)
-    _merge(cfg, st.get("config", {}), f"recipe stage {st.get('name', k)!r}")
-    if st.get("init") == "previous":
+    unknown = sorted(set(st) - {"name", "init", "config"})
+    if unknown or "name" not in st:
+        raise ValueError(f"recipe stage {st.get('name', k + 1)!r}: a stage has a name, an optional init "
+                         f"and a config" + (f"; unknown key {unknown[0]!r}" if unknown else ""))
+    if st.get("init", "previous") != "previous":
+        raise ValueError(f"recipe stage {st['name']!r}: init = {st['init']!r}; the only init is \"previous\" "
+                         "(set model.init in its config to start from a file)")
+    if "init" in st:
         if k == 0:
             raise ValueError("the first recipe stage has no previous stage to start from")
-        cfg["model"]["init"] = str(out / recipe["stage"][k - 1]["name"] / "last.pt")
+        cfg = stage_config(recipe, k - 1, out)
+        cfg["model"].update(init=str(out / recipe["stage"][k - 1]["name"] / "last.pt"), encoder_init="",
+                            freeze_encoder_bn=False)  # the checkpoint lists the batch norms kept frozen
+    else:
+        cfg = copy.deepcopy(DEFAULTS)
+    _merge(cfg, st.get("config", {}), f"recipe stage {st['name']!r}")
     return cfg
 
 
