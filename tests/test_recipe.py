@@ -79,6 +79,17 @@ def test_mixture_draws_by_weight_and_repeats_after_a_resume(tmp_path):
     np.testing.assert_array_equal(again[7]["image"], x["image"])
     with pytest.raises(ValueError, match="weights"):
         MixDataset([a], [-1], 5)
+    # each sample says whether the distillation teacher teaches its source
+    taught = MixDataset([a, b], [3, 1], 40, seed=5, distill=[True, False])
+    assert all(taught[i]["distill"] == (1.0 if taught.pick(i)[0] == 0 else 0.0) for i in range(40))
+    assert {float(mix[i]["distill"]) for i in range(10)} == {1.0}  # by default every source
+    with pytest.raises(ValueError, match="distill flag"):
+        MixDataset([a, b], [1, 1], 5, distill=[True])
+    from tplsd.train.trainer import _dataset, load_config
+
+    cfg = load_config(None, ["data.mix=[{ source = \"synth\", distill = \"no\" }]"])
+    with pytest.raises(ValueError, match=r"data.mix\[0\].distill = 'no'"):
+        _dataset(cfg, "train", 0, 2, "mobile")
 
 
 def test_a_stage_is_checked_before_it_trains():
@@ -141,7 +152,7 @@ teacher = "{{shared}}/models/mlsd/mlsd_tiny_512_fp32.pth"
 scale = 1.5
 [stage.config.data]
 val = ""
-mix = [{{ source = "{{labels_train}}", images = "{{photos}}" }}, {{ source = "synth" }}]
+mix = [{{ source = "{{labels_train}}", images = "{{photos}}" }}, {{ source = "synth", distill = false }}]
 [stage.config.optim]
 epochs = 1
 batch_size = 2
@@ -189,11 +200,13 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     assert second["augment"]["crop"] == 48 and second["optim"]["encoder_lr_scale"] == 0.3  # inherited
     assert second["optim"]["epochs"] == 1 and second["run"]["checkpoint_every"] == 1 and second["run"]["log_every"] == 1
     assert second["model"]["init"] == str(out / "first" / "last.pt") and not second["model"]["encoder_init"]
-    assert [m["source"] for m in second["data"]["mix"]] == ["t", "synth"] and not second["data"]["val"]
+    assert [m.get("distill", True) for m in second["data"]["mix"]] == [True, False] and not second["data"]["val"]
     # the second stage learnt from M-LSD tiny's maps beside the labels: both terms are in its loss
     logged = [json.loads(line) for line in (out / "second" / "log.jsonl").read_text().splitlines()]
     steps = [r for r in logged if r["kind"] == "train"]
-    assert steps and all(r["distill_root"] > 0 and r["distill_disp"] >= 0 for r in steps)
+    # (a batch of synthetic scenes alone, which the teacher does not teach, adds 0)
+    assert steps and all(r["distill_root"] >= 0 and r["distill_disp"] >= 0 for r in steps)
+    assert any(r["distill_root"] > 0 for r in steps)
     assert all(r["total"] == pytest.approx(50 * r["root"] + r["disp"] + 20 * r["line"] + r["distill"], rel=1e-4)
                for r in steps)
     det = tplsd.Detector(out / "model.onnx")

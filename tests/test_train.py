@@ -295,6 +295,28 @@ def test_distill_loss_compares_displacements_only_where_the_teacher_sees_a_root(
     assert float(p["distill"]) == pytest.approx(50 * float(p["distill_root"]) + 2 * 0.5)
 
 
+
+def test_distill_loss_teaches_only_the_samples_it_is_told_to():
+    """data.mix's `distill = false` (synthetic scenes, whose labels are exact): those images add
+    nothing, and the others count as they would alone."""
+    from tplsd.train.losses import distill_loss
+
+    torch.manual_seed(1)
+    teacher = {"root": torch.rand(3, 1, 16, 16), "disp": torch.randn(3, 4, 16, 16)}
+    student = {"root": torch.rand(3, 1, 16, 16).clamp(0.01, 0.99), "disp": torch.randn(3, 4, 16, 16)}
+    taught = torch.tensor([1.0, 0.0, 1.0])
+    p = distill_loss(student, teacher, samples=taught)
+    keep = [0, 2]
+    alone = distill_loss({k: v[keep] for k, v in student.items()}, {k: v[keep] for k, v in teacher.items()})
+    for k in ("distill_root", "distill_disp", "distill"):
+        assert float(p[k]) == pytest.approx(float(alone[k]), rel=1e-5), k
+    changed = {k: v.clone() for k, v in student.items()}
+    changed["root"][1], changed["disp"][1] = 0.5, 100.0  # the untaught image, far off the teacher
+    assert float(distill_loss(changed, teacher, samples=taught)["distill"]) == pytest.approx(float(p["distill"]))
+    none = distill_loss(student, teacher, samples=torch.zeros(3))
+    assert float(none["distill"]) == 0.0
+    assert float(distill_loss(student, teacher)["distill"]) != pytest.approx(float(p["distill"]))
+
 def test_onnx_weights_load_back_where_folded_convs_have_biases(tmp_path):
     """M-LSD's decoder convs have biases and batch norms; the exporter folds both into the conv,
     and load_onnx_weights gives the conv the folded bias and the batch norm nothing to add."""

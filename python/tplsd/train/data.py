@@ -295,16 +295,21 @@ class MixDataset(torch.utils.data.Dataset):
     """``length`` samples per epoch drawn from several datasets with sampling ``weights``: sample
     ``i`` of epoch ``e`` takes a source and, from a :class:`LineDataset`, an image at random from the
     stream ``(seed, e, i)``, so an epoch is the same after a resume; a :class:`SynthDataset` source
-    gives its own item ``i`` (new scenes every epoch). Each source keeps its own augmentation."""
+    gives its own item ``i`` (new scenes every epoch). Each source keeps its own augmentation.
+    Each sample also holds ``distill`` (1.0 or 0.0): whether its source is one that a distillation
+    teacher teaches (``distill``, one flag per source, default all)."""
 
     def __init__(self, sources: Sequence[Union["SynthDataset", "LineDataset"]], weights: Sequence[float], length: int, *,
-                 seed: int = 0):
+                 seed: int = 0, distill: Optional[Sequence[bool]] = None):
         w = np.asarray(weights, np.float64)
         if len(sources) == 0 or len(w) != len(sources) or not np.all(w >= 0) or w.sum() <= 0:
             raise ValueError(f"a data mixture needs sources with non-negative weights of positive sum, got {list(w)}")
         if length < 1:
             raise ValueError(f"a data mixture needs at least one sample per epoch, got length={length}")
-        self.sources, self.p = list(sources), w / w.sum()
+        flags = [True] * len(sources) if distill is None else [bool(f) for f in distill]
+        if len(flags) != len(sources):
+            raise ValueError(f"a data mixture needs one distill flag per source, got {len(flags)} for {len(sources)}")
+        self.sources, self.p, self.distill = list(sources), w / w.sum(), flags
         self.length, self.seed, self.epoch = int(length), int(seed), 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -325,9 +330,9 @@ class MixDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int):
         k, j = self.pick(i)
         src = self.sources[k]
-        if isinstance(src, LineDataset):
-            return src.item(j, [self.seed, self.epoch, int(i), k])
-        return src[j]
+        sample = src.item(j, [self.seed, self.epoch, int(i), k]) if isinstance(src, LineDataset) else src[j]
+        sample["distill"] = np.array(self.distill[k], np.float32)
+        return sample
 
 
 class EpochSampler(torch.utils.data.Sampler):

@@ -61,8 +61,8 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
         "val_length": 100,  # held-out synthetic scenes (seeds from val_seed on)
         "val_seed": 1_000_000_000,
         # A mixture instead of `train`: a list of {source = "synth" or annotations, images = folder,
-        # weight = sampling weight, augment = {...} overriding [augment] for that source}; mix_length
-        # samples per epoch
+        # weight = sampling weight, augment = {...} overriding [augment] for that source, distill =
+        # false to keep [distill]'s teacher off that source's samples}; mix_length samples per epoch
         "mix": [],
         "mix_length": 2000,
     },
@@ -211,9 +211,9 @@ def _dataset(cfg, which: str, seed: int, stride: int, spec: str = "tplsd"):
         sources: List[Union[SynthDataset, LineDataset]] = []
         weights: List[float] = []
         for k, m in enumerate(d["mix"]):
-            if not isinstance(m, dict) or "source" not in m or set(m) - {"source", "images", "weight", "augment"}:
+            if not isinstance(m, dict) or "source" not in m or set(m) - {"source", "images", "weight", "augment", "distill"}:
                 raise ValueError(f"data.mix[{k}] = {m!r}: expected {{source = ..., images = ..., weight = ..., "
-                                 "augment = {...}}")
+                                 "augment = {...}, distill = true or false}")
             mix_aug = _augment(cfg, m.get("augment"))
             if m["source"] == "synth":
                 sources.append(SynthDataset(int(d["mix_length"]), size, seed=seed, render_size=render, augment=mix_aug,
@@ -222,7 +222,10 @@ def _dataset(cfg, which: str, seed: int, stride: int, spec: str = "tplsd"):
                 sources.append(LineDataset(m["source"], m.get("images") or None, size, augment=mix_aug, seed=seed,
                                            map_stride=stride, targets=t, spec=spec))
             weights.append(float(m.get("weight", 1.0)))
-        return MixDataset(sources, weights, int(d["mix_length"]), seed=seed)
+            if not isinstance(m.get("distill", True), bool):
+                raise ValueError(f"data.mix[{k}].distill = {m['distill']!r}: expected true or false")
+        return MixDataset(sources, weights, int(d["mix_length"]), seed=seed,
+                          distill=[m.get("distill", True) for m in d["mix"]])
     aug: Optional[Augment] = _augment(cfg) if which == "train" else None
     if source == "synth":
         if which == "train":
@@ -444,7 +447,9 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
                 if teacher is not None:
                     with torch.no_grad():
                         t_maps = teacher.maps(x, float(dist["scale"]))
-                    d = distill_loss(o, t_maps, float(dist["min_score"]), float(dist["root"]), float(dist["disp"]))
+                    taught = batch["distill"].to(device) if "distill" in batch else None  # data.mix's distill flags
+                    d = distill_loss(o, t_maps, float(dist["min_score"]), float(dist["root"]), float(dist["disp"]),
+                                     samples=taught)
                     parts = {**parts, **d, "total": parts["total"] + d["distill"]}
                 losses = {k: float(v.detach()) for k, v in parts.items()}
                 if not math.isfinite(losses["total"]):
