@@ -18,7 +18,7 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 DECODING = {"dedupe": 0.0, "refine": {"snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
                                       "merge_weight": pytest.approx(0.2)}}
 # The previous default model on the 49 images, from its model card.
-PREVIOUS = {"sAP10": 30.5, "LAP": 38.6, "FH": 0.733}  # the `mobile-mlsd` model of one stage, shipped before (MODEL_CARD.md)
+PREVIOUS = {"sAP10": 39.0, "LAP": 41.0, "FH": 0.736}  # the `mobile-mlsd` model of two stages, shipped before (MODEL_CARD.md)
 
 
 def test_default_model_is_packaged_and_small():
@@ -29,7 +29,8 @@ def test_default_model_is_packaged_and_small():
     assert det.spec["resize"] == "area" and det.spec["color"] == "rgb"  # the `mobile` preprocessing
     d = det.spec["decode"]
     assert {"dedupe": d["dedupe"], "refine": d["refine"]} == DECODING  # MODEL_CARD.md, "Decoding"
-    assert d["alpha"] == 0.0 and d["threshold"] == pytest.approx(0.894, abs=1e-3)  # chosen on the validation split
+    assert d["alpha"] == 0.0 and d["nms_kernel"] == 3  # chosen on the validation split
+    assert d["threshold"] == pytest.approx(0.897, abs=1e-3)  # the best sF10 on the validation split
     assert sorted(q.name for q in p.parent.iterdir()) == ["default.onnx"]  # self-contained, nothing stale beside it
 
 
@@ -43,7 +44,7 @@ def test_detect_without_a_model_uses_the_default():
     full = tplsd.detect(EXAMPLES / "room.png", threshold=0.01)
     rep = M.evaluate([{"filename": "room.png", "lines": full.lines, "scores": full.scores}], example_gt(),
                      metrics=("sap",))
-    assert rep["sAP10"] > 53, rep["sAP10"]  # 57.0 when the model was made (the previous one: 51.3)
+    assert rep["sAP10"] > 57, rep["sAP10"]  # 61.1 when the model was made (the previous one: 57.0)
 
 
 def test_cli_detect_without_model(tmp_path, capsys):
@@ -81,7 +82,7 @@ def test_default_model_beats_lsd_and_the_previous_default_on_real_images(shared)
         rep[name] = {k: r[k] for k in ("sAP10", "LAP", "FH")}
     assert all(rep["ours"][k] > rep["lsd"][k] for k in ("sAP10", "LAP", "FH")), rep
     assert all(rep["ours"][k] > PREVIOUS[k] for k in ("sAP10", "LAP", "FH")), rep
-    band = {"sAP10": 38.0, "LAP": 40.0, "FH": 0.734}  # measured: 39.0 / 41.0 / 0.736 (MODEL_CARD.md)
+    band = {"sAP10": 39.2, "LAP": 40.8, "FH": 0.735}  # measured: 39.7 / 41.2 / 0.737 (MODEL_CARD.md)
     assert all(rep["ours"][k] > band[k] for k in ("sAP10", "LAP", "FH")), rep
 
 

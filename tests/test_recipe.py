@@ -220,11 +220,15 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     # each stage is a full config (the toy recipe above covers a stage started from the previous one)
     cfgs = [stage_config(r, k, Path("o")) for k in range(len(r["stage"]))]
     pth = str(Path(shared) / "models" / "mlsd" / "mlsd_tiny_512_fp32.pth")
-    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd", "mobile-mlsd"]
+    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd"] * 3
     assert cfgs[0]["model"]["encoder_init"] == pth and not cfgs[0]["distill"]["teacher"]
     # the second starts from the first (not from M-LSD's weights again), is taught by M-LSD tiny and
     # keeps the first's data and augmentation
     assert cfgs[1]["model"]["init"] == str(Path("o") / "photos" / "last.pt") and not cfgs[1]["model"]["encoder_init"]
     assert cfgs[1]["distill"]["teacher"] == pth and cfgs[1]["data"] == cfgs[0]["data"]
-    assert cfgs[1]["augment"] == cfgs[0]["augment"] and cfgs[1]["run"]["seed"] != cfgs[0]["run"]["seed"]
+    assert cfgs[1]["augment"] == cfgs[0]["augment"]
+    # the third, from the second, keeps the teacher off the synthetic scenes
+    assert cfgs[2]["model"]["init"] == str(Path("o") / "distill" / "last.pt") and cfgs[2]["distill"]["teacher"] == pth
+    assert [(m["source"], m.get("distill", True)) for m in cfgs[2]["data"]["mix"]] == [("t.json", True), ("synth", False)]
+    assert len({c["run"]["seed"] for c in cfgs}) == 3  # each stage draws its own samples
     assert main(["train", "--recipe", "default", "--config", "tiny"]) == 2

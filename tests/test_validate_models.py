@@ -42,17 +42,18 @@ def test_validate_models_writes_every_set_and_decoding(tmp_path, model):
 def test_raw_decoding_turns_off_every_refinement_of_the_default_models_spec(model):
     """"raw" must be TP-LSD's decoding without refinements: every setting in which the packaged
     spec differs from the tplsd preset is reset to the preset's value, but the threshold (which the
-    script sets) and PFM's alpha (how peaks are scored, which both decodings keep; 0 in the
-    packaged spec, MODEL_CARD.md "Decoding")."""
+    script sets) and how the peaks are found and scored (PEAKS: alpha 0 and 3 x 3 NMS in the
+    packaged spec, MODEL_CARD.md "Decoding"), which both decodings keep."""
     sys.path.insert(0, str(SCRIPT.parent))
     try:
-        from validate_models import RAW
+        from validate_models import PEAKS, RAW
     finally:
         sys.path.remove(str(SCRIPT.parent))
     spec = tplsd.Detector(model).spec["decode"]
     preset = tplsd.Detector(model, spec="tplsd").spec["decode"]
-    differ = {k for k in spec if spec[k] != preset[k] and k not in ("threshold", "alpha")}
-    assert differ <= set(RAW), differ - set(RAW)
+    differ = {k for k in spec if spec[k] != preset[k] and k != "threshold"}
+    assert differ <= set(RAW) | set(PEAKS), differ - set(RAW) - set(PEAKS)
+    assert not set(RAW) & set(PEAKS) and set(PEAKS) <= set(spec)
     assert set(RAW) == {"dedupe", "refine"}
     assert RAW["dedupe"] == preset["dedupe"]
     # every refinement off, as in the preset (merge_weight acts only with merging on)
