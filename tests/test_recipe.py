@@ -109,6 +109,7 @@ def test_a_stage_is_checked_before_it_trains():
     assert second["optim"]["lr"] == 0.5 and second["optim"]["epochs"] == 3
     assert second["model"]["init"] == str(Path("o") / "a" / "last.pt") and second["model"]["encoder_init"] == ""
 
+
 def _toy_recipe(tmp_path, photos, shared):
     text = f"""
 [label]

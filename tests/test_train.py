@@ -295,7 +295,6 @@ def test_distill_loss_compares_displacements_only_where_the_teacher_sees_a_root(
     assert float(p["distill"]) == pytest.approx(50 * float(p["distill_root"]) + 2 * 0.5)
 
 
-
 def test_distill_loss_teaches_only_the_samples_it_is_told_to():
     """data.mix's `distill = false` (synthetic scenes, whose labels are exact): those images add
     nothing, and the others count as they would alone."""
@@ -316,6 +315,7 @@ def test_distill_loss_teaches_only_the_samples_it_is_told_to():
     none = distill_loss(student, teacher, samples=torch.zeros(3))
     assert float(none["distill"]) == 0.0
     assert float(distill_loss(student, teacher)["distill"]) != pytest.approx(float(p["distill"]))
+
 
 def test_onnx_weights_load_back_where_folded_convs_have_biases(tmp_path):
     """M-LSD's decoder convs have biases and batch norms; the exporter folds both into the conv,

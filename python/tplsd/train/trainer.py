@@ -210,10 +210,13 @@ def _dataset(cfg, which: str, seed: int, stride: int, spec: str = "tplsd"):
     if which == "train" and d["mix"]:
         sources: List[Union[SynthDataset, LineDataset]] = []
         weights: List[float] = []
+        taught: List[bool] = []
         for k, m in enumerate(d["mix"]):
             if not isinstance(m, dict) or "source" not in m or set(m) - {"source", "images", "weight", "augment", "distill"}:
                 raise ValueError(f"data.mix[{k}] = {m!r}: expected {{source = ..., images = ..., weight = ..., "
                                  "augment = {...}, distill = true or false}")
+            if not isinstance(m.get("distill", True), bool):
+                raise ValueError(f"data.mix[{k}].distill = {m['distill']!r}: expected true or false")
             mix_aug = _augment(cfg, m.get("augment"))
             if m["source"] == "synth":
                 sources.append(SynthDataset(int(d["mix_length"]), size, seed=seed, render_size=render, augment=mix_aug,
@@ -222,10 +225,8 @@ def _dataset(cfg, which: str, seed: int, stride: int, spec: str = "tplsd"):
                 sources.append(LineDataset(m["source"], m.get("images") or None, size, augment=mix_aug, seed=seed,
                                            map_stride=stride, targets=t, spec=spec))
             weights.append(float(m.get("weight", 1.0)))
-            if not isinstance(m.get("distill", True), bool):
-                raise ValueError(f"data.mix[{k}].distill = {m['distill']!r}: expected true or false")
-        return MixDataset(sources, weights, int(d["mix_length"]), seed=seed,
-                          distill=[m.get("distill", True) for m in d["mix"]])
+            taught.append(m.get("distill", True))
+        return MixDataset(sources, weights, int(d["mix_length"]), seed=seed, distill=taught)
     aug: Optional[Augment] = _augment(cfg) if which == "train" else None
     if source == "synth":
         if which == "train":
