@@ -295,26 +295,44 @@ def test_distill_loss_compares_displacements_only_where_the_teacher_sees_a_root(
     assert float(p["distill"]) == pytest.approx(50 * float(p["distill_root"]) + 2 * 0.5)
 
 
-def test_distill_loss_teaches_only_the_samples_it_is_told_to():
-    """data.mix's `distill = false` (synthetic scenes, whose labels are exact): those images add
-    nothing, and the others count as they would alone."""
+def test_the_teacher_reads_only_the_images_it_teaches():
+    """data.mix's `distill = false` (synthetic scenes, whose labels are exact): the teacher never
+    sees those images, they add nothing, and the others count as they would alone."""
     from tplsd.train.losses import distill_loss
+    from tplsd.train.trainer import distill_batch
 
     torch.manual_seed(1)
-    teacher = {"root": torch.rand(3, 1, 16, 16), "disp": torch.randn(3, 4, 16, 16)}
-    student = {"root": torch.rand(3, 1, 16, 16).clamp(0.01, 0.99), "disp": torch.randn(3, 4, 16, 16)}
-    taught = torch.tensor([1.0, 0.0, 1.0])
-    p = distill_loss(student, teacher, samples=taught)
+    maps = {"root": torch.rand(3, 1, 16, 16), "disp": torch.randn(3, 4, 16, 16)}
+
+    class Teacher:  # MlsdTiny's interface: maps(images, scale); this one knows each image by its value
+        seen: list = []
+
+        def maps(self, x, scale):
+            assert scale == 1.6
+            idx = [int(v) for v in x[:, 0, 0, 0]]
+            self.seen.append(idx)
+            return {k: v[idx] for k, v in maps.items()}
+
+    x = torch.arange(3.0)[:, None, None, None].expand(3, 3, 8, 8)
+    student = {"root": torch.rand(3, 1, 16, 16).clamp(0.01, 0.99), "disp": torch.randn(3, 4, 16, 16),
+               "line": torch.rand(3, 1, 16, 16)}
+    dist = {"scale": 1.6, "min_score": 0.1, "root": 50.0, "disp": 1.0}
+    teacher = Teacher()
+    p = distill_batch(teacher, x, student, torch.tensor([1.0, 0.0, 1.0]), dist)
+    assert teacher.seen == [[0, 2]]
     keep = [0, 2]
-    alone = distill_loss({k: v[keep] for k, v in student.items()}, {k: v[keep] for k, v in teacher.items()})
+    alone = distill_loss({k: v[keep] for k, v in student.items()}, {k: v[keep] for k, v in maps.items()})
     for k in ("distill_root", "distill_disp", "distill"):
-        assert float(p[k]) == pytest.approx(float(alone[k]), rel=1e-5), k
-    changed = {k: v.clone() for k, v in student.items()}
-    changed["root"][1], changed["disp"][1] = 0.5, 100.0  # the untaught image, far off the teacher
-    assert float(distill_loss(changed, teacher, samples=taught)["distill"]) == pytest.approx(float(p["distill"]))
-    none = distill_loss(student, teacher, samples=torch.zeros(3))
-    assert float(none["distill"]) == 0.0
-    assert float(distill_loss(student, teacher)["distill"]) != pytest.approx(float(p["distill"]))
+        assert float(p[k]) == pytest.approx(float(alone[k]), rel=1e-6), k
+    everyone = distill_batch(teacher, x, student, None, dist)
+    assert teacher.seen[-1] == [0, 1, 2]
+    assert float(everyone["distill"]) == pytest.approx(float(distill_loss(student, maps)["distill"]), rel=1e-6)
+    assert float(everyone["distill"]) != pytest.approx(float(p["distill"]))
+    none = distill_batch(teacher, x, student, torch.zeros(3), dist)
+    assert len(teacher.seen) == 2 and float(none["distill"]) == 0.0
+    root = student["root"].clone().requires_grad_()
+    distill_batch(teacher, x, {**student, "root": root}, torch.zeros(3), dist)["distill"].backward()
+    assert root.grad is not None and not root.grad.any()  # in the graph, with no pull: the step's total backpropagates
 
 
 def test_onnx_weights_load_back_where_folded_convs_have_biases(tmp_path):

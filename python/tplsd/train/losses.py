@@ -4,27 +4,22 @@ total = 50 * root + 1 * disp + 20 * line (all weights configurable)."""
 
 from __future__ import annotations
 
-from typing import Dict, Optional
+from typing import Dict
 
 import torch
 import torch.nn.functional as F
 
 
-def weighted_bce(pred: torch.Tensor, target: torch.Tensor, max_weight: float = 100.0,
-                 samples: Optional[torch.Tensor] = None) -> torch.Tensor:
+def weighted_bce(pred: torch.Tensor, target: torch.Tensor, max_weight: float = 100.0) -> torch.Tensor:
     """BCE with the positive term weighted by the negative-to-positive mass ratio of each image
-    (capped at ``max_weight``), so the sparse positives are not drowned out. ``samples`` ``(B,)``
-    (0 or 1): the images that count; the mean is over them (0 when there are none)."""
+    (capped at ``max_weight``), so the sparse positives are not drowned out."""
     pred = pred.clamp(1e-6, 1 - 1e-6)
     dims = tuple(range(1, target.dim()))
     pos = target.sum(dims, keepdim=True)
     neg = (1 - target).sum(dims, keepdim=True)
     w = (neg / pos.clamp(min=1.0)).clamp(1.0, max_weight)
     loss = -(w * target * torch.log(pred) + (1 - target) * torch.log(1 - pred))
-    if samples is None:
-        return loss.mean()
-    per_image = loss.mean(dims)
-    return (per_image * samples).sum() / samples.sum().clamp(min=1.0)
+    return loss.mean()
 
 
 def displacement_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -50,20 +45,16 @@ def tplsd_loss(out: Dict[str, torch.Tensor], targets: Dict[str, torch.Tensor], w
 
 
 def distill_loss(out: Dict[str, torch.Tensor], teacher: Dict[str, torch.Tensor], min_score: float = 0.1,
-                 w_root: float = 50.0, w_disp: float = 1.0,
-                 samples: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+                 w_root: float = 50.0, w_disp: float = 1.0) -> Dict[str, torch.Tensor]:
     """Map-for-map distillation from a teacher with the same tri-point maps (:class:`MlsdTiny`):
     the root map against the teacher's as a soft target (the weighted BCE of the labels), the
     displacements by smooth L1 wherever the teacher's root map, max-pooled 3x3, reaches
     ``min_score`` (where it places a segment's midpoint, its displacements mean something).
-    ``samples`` ``(B,)`` (0 or 1): the images the teacher teaches (``data.mix``'s ``distill``);
-    default all."""
+    Images the teacher does not teach (``data.mix``'s ``distill = false``) are left out before:
+    ``trainer.distill_batch``."""
     t_root = teacher["root"].float()
     mask = (F.max_pool2d(t_root, 3, 1, 1) >= min_score).float()
-    if samples is not None:
-        samples = samples.float()
-        mask = mask * samples[:, None, None, None]
-    parts = {"distill_root": weighted_bce(out["root"], t_root, samples=samples),
+    parts = {"distill_root": weighted_bce(out["root"], t_root),
              "distill_disp": displacement_loss(out["disp"], teacher["disp"].float(), mask)}
     parts["distill"] = w_root * parts["distill_root"] + w_disp * parts["distill_disp"]
     return parts

@@ -320,6 +320,24 @@ def _save(path: Path, state: Dict[str, Any]) -> None:
     os.replace(tmp, path)  # never a half-written checkpoint
 
 
+
+def distill_batch(teacher, x: torch.Tensor, out: Dict[str, torch.Tensor], taught: Optional[torch.Tensor],
+                  dist: Dict[str, Any]) -> Dict[str, torch.Tensor]:
+    """``[distill]``'s terms for one batch (:func:`losses.distill_loss`). ``taught`` ``(B,)``: data.mix's
+    ``distill`` flags of the batch's images (None: all taught). The teacher reads the taught images
+    only, so the others cost no teacher time and add nothing; with none taught the terms are 0."""
+    if taught is not None:
+        keep = torch.nonzero(taught.to(x.device) > 0).flatten()
+        if len(keep) == 0:
+            zero = out["root"].sum() * 0.0
+            return {"distill_root": zero, "distill_disp": zero, "distill": zero}
+        if len(keep) < len(x):
+            x, out = x[keep], {k: out[k][keep] for k in ("root", "disp")}
+    with torch.no_grad():
+        t_maps = teacher.maps(x, float(dist["scale"]))
+    return distill_loss(out, t_maps, float(dist["min_score"]), float(dist["root"]), float(dist["disp"]))
+
+
 def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] = None,
           progress: bool = True) -> Dict[str, Any]:
     """Train as ``cfg`` says, writing to ``out``; ``resume``: a checkpoint to continue from (its
@@ -446,11 +464,7 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
                 o = {k: v.float() for k, v in o.items()}
                 parts = tplsd_loss(o, tg, w["root"], w["disp"], w["line"])
                 if teacher is not None:
-                    with torch.no_grad():
-                        t_maps = teacher.maps(x, float(dist["scale"]))
-                    taught = batch["distill"].to(device) if "distill" in batch else None  # data.mix's distill flags
-                    d = distill_loss(o, t_maps, float(dist["min_score"]), float(dist["root"]), float(dist["disp"]),
-                                     samples=taught)
+                    d = distill_batch(teacher, x, o, batch.get("distill"), dist)
                     parts = {**parts, **d, "total": parts["total"] + d["distill"]}
                 losses = {k: float(v.detach()) for k, v in parts.items()}
                 if not math.isfinite(losses["total"]):
