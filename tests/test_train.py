@@ -305,7 +305,8 @@ def test_the_teacher_reads_only_the_images_it_teaches():
     maps = {"root": torch.rand(3, 1, 16, 16), "disp": torch.randn(3, 4, 16, 16)}
 
     class Teacher:  # MlsdTiny's interface: maps(images, scale); this one knows each image by its value
-        seen: list = []
+        def __init__(self):
+            self.seen = []
 
         def maps(self, x, scale):
             assert scale == 1.6

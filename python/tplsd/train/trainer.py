@@ -320,7 +320,6 @@ def _save(path: Path, state: Dict[str, Any]) -> None:
     os.replace(tmp, path)  # never a half-written checkpoint
 
 
-
 def distill_batch(teacher, x: torch.Tensor, out: Dict[str, torch.Tensor], taught: Optional[torch.Tensor],
                   dist: Dict[str, Any]) -> Dict[str, torch.Tensor]:
     """``[distill]``'s terms for one batch (:func:`losses.distill_loss`). ``taught`` ``(B,)``: data.mix's
