@@ -221,7 +221,7 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     # each stage is a full config (the toy recipe above covers a stage started from the previous one)
     cfgs = [stage_config(r, k, Path("o")) for k in range(len(r["stage"]))]
     pth = str(Path(shared) / "models" / "mlsd" / "mlsd_tiny_512_fp32.pth")
-    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd"] * 3
+    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd"] * 4
     assert cfgs[0]["model"]["encoder_init"] == pth and not cfgs[0]["distill"]["teacher"]
     # the second starts from the first (not from M-LSD's weights again), is taught by M-LSD tiny and
     # keeps the first's data and augmentation
@@ -231,5 +231,10 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     # the third, from the second, keeps the teacher off the synthetic scenes
     assert cfgs[2]["model"]["init"] == str(Path("o") / "distill" / "last.pt") and cfgs[2]["distill"]["teacher"] == pth
     assert [(m["source"], m.get("distill", True)) for m in cfgs[2]["data"]["mix"]] == [("t.json", True), ("synth", False)]
-    assert len({c["run"]["seed"] for c in cfgs}) == 3  # each stage draws its own samples
+    # the fourth projects the deformable convs' inputs to 16 channels at a 352 input, with the third's teacher and data
+    assert cfgs[3]["model"]["init"] == str(Path("o") / "distill-photos" / "last.pt")
+    assert (cfgs[3]["model"]["options"], cfgs[3]["model"]["input_size"]) == ({"deform_in": 16}, 352)
+    assert cfgs[3]["distill"] == cfgs[2]["distill"] and cfgs[3]["data"] == cfgs[2]["data"]
+    assert r["export"]["input_size"] == 352
+    assert len({c["run"]["seed"] for c in cfgs}) == 4  # each stage draws its own samples
     assert main(["train", "--recipe", "default", "--config", "tiny"]) == 2

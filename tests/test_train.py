@@ -92,10 +92,11 @@ def test_losses():
     assert float(weighted_bce(pred, target)) > 3 * float(torch.nn.functional.binary_cross_entropy(pred, target))
 
 
-@pytest.mark.parametrize("name", ["tiny", "lite", "res34", "hg", "mobile", "mobile-mlsd"])
-def test_exported_model_runs_from_rust_like_pytorch(name, tmp_path):
+@pytest.mark.parametrize("name,options", [("tiny", {}), ("lite", {}), ("res34", {}), ("hg", {}), ("mobile", {}),
+                                          ("mobile-mlsd", {}), ("mobile-mlsd", {"deform_in": 8})])
+def test_exported_model_runs_from_rust_like_pytorch(name, options, tmp_path):
     torch.manual_seed(0)
-    m = create_model(name, input_size=128).eval()
+    m = create_model(name, input_size=128, **options).eval()
     spec = export_onnx(m, tmp_path / "m.onnx", family=f"tplsd-{name}")
     det = tplsd.Detector(tmp_path / "m.onnx")  # everything from the metadata
     assert det.spec == spec and det.input_size == (128, 128)

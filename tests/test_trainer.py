@@ -321,13 +321,111 @@ def test_init_from_an_exported_onnx_file(tmp_path):
         train(small(1, f"model.init='{tmp_path / 'bad.onnx'}'"), tmp_path / "b", progress=False)
 
 
+def test_folding_batch_norms_keeps_the_function_and_matches_the_exported_file(tmp_path):
+    """fold_batchnorms leaves the network's eval-mode maps as they were and folds the batch norms
+    that the exporter folds (those load_onnx_weights reads back as folded), to the same values."""
+    from tplsd.train.export import export_onnx, fold_batchnorms, load_onnx_weights
+    from tplsd.train.models import create_model
+
+    torch.manual_seed(0)
+    model = create_model("mobile-mlsd", input_size=64).eval()
+    for m in model.modules():  # statistics far from the identity, so that folding matters
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.5, 2.0), m.weight.data.uniform_(0.5, 1.5)
+    export_onnx(model, tmp_path / "m.onnx")
+    x = torch.rand(1, 3, 64, 64) * 2 - 1
+    with torch.no_grad():
+        before = model(x)
+        folded = fold_batchnorms(model)
+        after = model(x)
+    assert all(torch.allclose(before[k], after[k], atol=1e-4, rtol=1e-4) for k in before)
+    back = create_model("mobile-mlsd", input_size=64).eval()
+    assert load_onnx_weights(back, tmp_path / "m.onnx") == folded
+    mine, theirs = model.state_dict(), back.state_dict()
+    assert all(torch.allclose(mine[k].float(), theirs[k].float(), atol=1e-5) for k in mine)
+
+
+def test_deformable_layers_factor_through_a_projection(tmp_path):
+    """reduce_deformables: at full rank the network with projected deformable inputs computes what
+    the full one does; at a lower rank, the factoring in the norm of the measured inputs keeps the
+    two filter banks closer on those inputs than the plain one does (it is the best there); and
+    model.init from a checkpoint or from its exported file gives the same start and the same
+    batch norms to keep frozen."""
+    from tplsd.train.export import export_onnx
+    from tplsd.train.models import Deformable, create_model, deformable_moments, reduce_deformables
+    from tplsd.train.trainer import init_weights
+
+    torch.manual_seed(0)
+    full = create_model("tiny", input_size=64, head=8).eval()
+    for m in full.modules():  # trained-looking offsets and statistics
+        if isinstance(m, Deformable):
+            m.offset.weight.data.normal_(0, 0.05)
+        if isinstance(m, torch.nn.BatchNorm2d):  # (distinct, so that the exporter shares no initializer)
+            m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.5, 2.0), m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.2, 0.2)
+    x = torch.rand(4, 3, 64, 64)
+    cin = full.disp_head[0][0].conv.weight.shape[1]
+    exact = create_model("tiny", input_size=64, head=8, deform_in=cin).eval()
+    reduce_deformables(full, exact)
+    with torch.no_grad():
+        a, b = full(x), exact(x)
+    assert all(torch.allclose(a[k], b[k], atol=1e-4, rtol=1e-4) for k in a)
+
+    moments = deformable_moments(full, [x[:2], x[2:]])
+    assert sorted(moments) == ["disp_head.0.0", "root_head.0.0"] and moments["disp_head.0.0"].shape == (cin, cin)
+    feats = {}
+    hooks = [m.register_forward_pre_hook(lambda mod, args, n=n: feats.__setitem__(n, args[0]))
+             for n, m in full.named_modules() if isinstance(m, Deformable)]
+    with torch.no_grad():
+        full(x)
+    for h in hooks:
+        h.remove()
+
+    def error(reduced):  # the stacked, unit-norm filter banks' error on the measured inputs
+        total = 0.0
+        for n, src in full.named_modules():
+            if not isinstance(src, Deformable):
+                continue
+            dst = dict(reduced.named_modules())[n]
+            f = feats[n]
+            for w_full, w_red in ((src.conv.weight, dst.conv.weight), (src.offset.weight, dst.offset.weight)):
+                want = torch.nn.functional.conv2d(f, w_full, padding=1)
+                got = torch.nn.functional.conv2d(dst.reduce(f), w_red, padding=1)
+                total += float(((want - got) ** 2).sum() / w_full.norm() ** 2)
+        return total
+
+    plain, measured = (create_model("tiny", input_size=64, head=8, deform_in=4).eval() for _ in range(2))
+    with torch.no_grad():
+        reduce_deformables(full, plain)
+        reduce_deformables(full, measured, moments)
+        assert error(measured) < 0.9 * error(plain)
+    with pytest.raises(ValueError, match="needs a network without deform_in"):
+        reduce_deformables(full, create_model("tiny", input_size=64, head=4, deform_in=4))
+
+    torch.save({"model": full.state_dict(), "config": {}}, tmp_path / "f.pt")
+    export_onnx(full, tmp_path / "f.onnx")
+    starts = {}
+    for name in ("f.pt", "f.onnx"):
+        m = create_model("tiny", input_size=64, head=8, deform_in=4)
+        frozen = init_weights(m, tmp_path / name, lambda: [x[:2], x[2:]])
+        with torch.no_grad():
+            starts[name] = (frozen, m.eval()(x))
+    assert starts["f.pt"][0] == starts["f.onnx"][0] and "root_head.1.1" in starts["f.pt"][0]
+    assert all(torch.allclose(starts["f.pt"][1][k], starts["f.onnx"][1][k], atol=1e-4) for k in a)
+    # a file that already has the projection loads as it is
+    torch.save({"model": measured.state_dict(), "config": {}}, tmp_path / "r.pt")
+    again = create_model("tiny", input_size=64, head=8, deform_in=4)
+    assert init_weights(again, tmp_path / "r.pt") == []
+    assert all(torch.equal(v, measured.state_dict()[k]) for k, v in again.state_dict().items())
+
+
 def test_the_packaged_model_loads_for_fine_tuning():
     """The default model's ONNX file rebuilds its network (MODEL_CARD.md) exactly: its maps are the detector's."""
     from tplsd.train.export import load_onnx_weights
     from tplsd.train.models import create_model
 
     det = tplsd.Detector(tplsd.default_model_path())
-    model = create_model("mobile-mlsd", input_size=320)
+    model = create_model("mobile-mlsd", input_size=352, deform_in=16)
     load_onnx_weights(model, tplsd.default_model_path())
     img = (np.random.default_rng(1).random((240, 300, 3)) * 255).astype(np.uint8)
     with torch.no_grad():

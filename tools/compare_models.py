@@ -8,7 +8,7 @@ Per method and data set: sAP5/10/15, LAP, FH and APH, the average number of segm
 frames per second (median over the images of preprocessing + inference + decoding; image files are
 decoded beforehand). All methods see the same RGB images:
 
-- tplsd default: the packaged model (or ``--model``), at its 320x320 input, decoded with
+- tplsd default: the packaged model (or ``--model``), at its own input size, decoded with
   ``--threshold`` (default 0.01) so that the metrics see the whole precision-recall curve;
 - OpenCV LSD: ``cv2.createLineSegmentDetector(LSD_REFINE_ADV)`` on the grey image resized to
   320x320 as in the TP-LSD paper, lines scaled back; score = nfa / (nfa + 10), a monotone map of its
@@ -118,9 +118,11 @@ def main():
     if model is None:
         raise SystemExit("no packaged model in this build; pass --model")
     mlsd = shared / "models" / "mlsd"
-    ours_threshold = tplsd.Detector(model).spec["decode"]["threshold"]
+    ours_det = tplsd.Detector(model)
+    ours_threshold = ours_det.spec["decode"]["threshold"]
+    ours = f"tplsd default ({ours_det.input_size[0]})"
     methods = {
-        "tplsd default (320)": detector_method(model, threshold=args.threshold),
+        ours: detector_method(model, threshold=args.threshold),
         "OpenCV LSD (320)": lsd_method(),
         "M-LSD tiny (320)": detector_method(mlsd / "mlsd_tiny_320_maps.onnx", "mlsd", threshold=0.01, min_length=10),
         "M-LSD tiny (512)": detector_method(mlsd / "mlsd_tiny_512_maps.onnx", "mlsd", threshold=0.01, min_length=10),
@@ -129,8 +131,8 @@ def main():
                                                      min_length=10),
     }
     if args.previous:
-        methods = {"tplsd default (320)": methods.pop("tplsd default (320)"),
-                   "previous default (320)": detector_method(args.previous, threshold=args.threshold), **methods}
+        previous = f"previous default ({tplsd.Detector(args.previous).input_size[0]})"
+        methods = {ours: methods.pop(ours), previous: detector_method(args.previous, threshold=args.threshold), **methods}
     gt_real = load_ground_truth(shared / "data" / "wireframe" / "test49.json")
     img_real = [np.asarray(Image.open(shared / "data" / "wireframe" / "images" / g["filename"]).convert("RGB"))
                 for g in gt_real]
@@ -176,7 +178,7 @@ def main():
     for i in np.linspace(0, len(gt_real) - 1, args.overlays).round().astype(int):
         img, gt = img_real[i], gt_real[i]
         panels = []
-        for name, color in (("tplsd default (320)", (255, 64, 0)), ("OpenCV LSD (320)", (0, 160, 255)),
+        for name, color in ((ours, (255, 64, 0)), ("OpenCV LSD (320)", (0, 160, 255)),
                             ("M-LSD tiny (320)", (0, 200, 0))):
             p = real_preds[name][i]
             # each method at its own display threshold: the spec's, LSD's nfa 10, M-LSD's 0.1

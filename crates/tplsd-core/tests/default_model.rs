@@ -17,7 +17,7 @@ fn embedded_model_finds_the_example_scene_lines() {
     }
     assert!(DEFAULT_MODEL.len() < 10_000_000, "the default model must stay under 10 MB");
     let det = Detector::default_builder().build().unwrap();
-    assert_eq!(det.input_size(), [320, 320]);
+    assert_eq!(det.input_size(), [352, 352]);
     assert_eq!(det.spec().family, "tplsd-default");
     // The decoding chosen on the validation split (MODEL_CARD.md, "Decoding").
     assert_eq!((det.spec().decode.alpha, det.spec().decode.nms_kernel), (0.0, 3));
@@ -47,5 +47,5 @@ fn embedded_model_finds_the_example_scene_lines() {
     let sample = Sample { filename: "room.png", width: 480.0, height: 360.0, gt: &gt, pred: &pred, scores: &scores };
     let report = evaluate(&[sample], &EvalConfig::default()).unwrap();
     let sap10 = report.sap[&10].ap;
-    assert!(sap10 > 57.0, "sAP10 {sap10:.1} on the example scene (61.1 when the model was made)");
+    assert!(sap10 > 55.0, "sAP10 {sap10:.1} on the example scene (58.1 when the model was made)");
 }

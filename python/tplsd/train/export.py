@@ -134,6 +134,34 @@ def load_onnx_weights(model, path: os.PathLike) -> List[str]:
     return folded
 
 
+@torch.no_grad()
+def fold_batchnorms(model) -> List[str]:
+    """Fold each batch norm that follows a convolution into it, as :func:`export_onnx`'s file has
+    it and :func:`load_onnx_weights` reads it back: the convolution's filters take the batch
+    norm's scale, and the batch norm becomes the identity plus the folded bias (the
+    convolution's own bias where it has one). Same function in eval mode; returns the names of
+    the batch norms folded, to keep frozen (their statistics are no longer the network's own)."""
+    mods = list(model.named_modules())
+    folded = []
+    for (_, conv), (bn_name, bn) in zip(mods, mods[1:]):
+        if not (isinstance(conv, torch.nn.Conv2d) and isinstance(bn, torch.nn.BatchNorm2d)):
+            continue
+        mean, var = cast(torch.Tensor, bn.running_mean), cast(torch.Tensor, bn.running_var)
+        scale = bn.weight / torch.sqrt(var + bn.eps)
+        bias = bn.bias - mean * scale + (conv.bias * scale if conv.bias is not None else 0)
+        conv.weight.mul_(scale.view(-1, 1, 1, 1))
+        if conv.bias is not None:
+            conv.bias.copy_(bias)
+            bn.bias.zero_()
+        else:
+            bn.bias.copy_(bias)
+        bn.weight.fill_(1.0)
+        mean.zero_()
+        var.fill_(1.0 - bn.eps)  # sqrt(var + eps) = 1
+        folded.append(bn_name)
+    return folded
+
+
 class _FrozenBatchNorm2d(torch.nn.BatchNorm2d):
     """A batch norm that stays in eval mode (frozen statistics); its affine parameters train."""
 

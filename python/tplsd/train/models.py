@@ -20,7 +20,8 @@ a compact network of our own for CPUs (narrow ResNet18-style encoder, ``lite`` h
 and ``mobile-mlsd`` (the same encoder with TensorFlow's padding, as it was trained, and M-LSD
 tiny's own decoder, both loaded from its weights; only TP-LSD's heads start from scratch).
 Ablation switches: ``lsb``, ``fam``, ``mcm`` (the paper's Table 2 rows);
-PFM's alpha is a decoding setting.
+PFM's alpha is a decoding setting. ``deform_in`` puts a 1x1 projection before each deformable
+convolution (:class:`Deformable`; :func:`reduce_deformables` starts one from a trained network).
 
 Outputs: ``{"root": (B, 1, h, w) in (0, 1), "disp": (B, 4, h, w) in output-map pixels,
 "line": (B, 1, h, w) in (0, 1)}`` with ``(h, w)`` the input size divided by ``cfg.stride``.
@@ -88,16 +89,25 @@ class DecoderBlock(nn.Module):
 
 
 class Deformable(nn.Module):
-    """3x3 modulated deformable conv (DCNv2): offsets and a sigmoid mask from a plain 3x3 conv."""
+    """3x3 modulated deformable conv (DCNv2): offsets and a sigmoid mask from a plain 3x3 conv.
 
-    def __init__(self, cin: int, cout: int):
+    ``reduce`` > 0: both read a 1x1 projection of the input to ``reduce`` channels. ONNX
+    Runtime's CPU ``DeformConv`` costs by its input channels, not its output ones (MODEL_CARD.md).
+    The projection has no bias, so that it commutes with the bilinear sampling and its zero
+    padding: a full-rank one loses nothing (:func:`reduce_deformables`)."""
+
+    def __init__(self, cin: int, cout: int, reduce: int = 0):
         super().__init__()
-        self.offset = nn.Conv2d(cin, 27, 3, 1, 1)
+        self.reduce = nn.Conv2d(cin, reduce, 1, bias=False) if reduce else None
+        c = reduce or cin
+        self.offset = nn.Conv2d(c, 27, 3, 1, 1)
         nn.init.zeros_(self.offset.weight)
         nn.init.zeros_(cast(torch.Tensor, self.offset.bias))
-        self.conv = DeformConv2d(cin, cout, 3, 1, 1, bias=False)
+        self.conv = DeformConv2d(c, cout, 3, 1, 1, bias=False)
 
     def forward(self, x):
+        if self.reduce is not None:
+            x = self.reduce(x)
         o = self.offset(x)
         offset, mask = o[:, :18], torch.sigmoid(o[:, 18:])
         if self.training:  # same function, ~7x faster backward on CPU than torchvision's kernel
@@ -142,6 +152,7 @@ class ModelConfig:
     lsb: bool = True  # line segmentation branch
     fam: bool = True  # feature attention: line (and root) maps fed back
     mcm: bool = True  # deformable + dilated convs in the root head (else plain 3x3 convs)
+    deform_in: int = 0  # > 0: the deformable convs read a 1x1 projection of their input to this many channels
     input_size: int = 320
     arch: str = "unet"  # "unet" (ResNet encoder + decoder), "hourglass" or "mobile" (MobileNetV2 encoder)
     stacks: int = 2  # hourglass only
@@ -485,14 +496,15 @@ class TPLSD(nn.Module):
             self.line_head = nn.Sequential(conv_bn_relu(c, h), nn.Conv2d(h, 1, 3, 1, 1))
         extra = 1 if (cfg.lsb and cfg.fam) else 0
         self.fam1 = nn.Conv2d(1, 1, 1) if extra else None
-        first = nn.Sequential(Deformable(c + extra, h), nn.BatchNorm2d(h), nn.ReLU(inplace=True)) if cfg.mcm \
+        first = nn.Sequential(Deformable(c + extra, h, cfg.deform_in), nn.BatchNorm2d(h), nn.ReLU(inplace=True)) if cfg.mcm \
             else conv_bn_relu(c + extra, h)
         dil = 2 if cfg.mcm else 1
         self.root_head = nn.Sequential(first, conv_bn_relu(h, h, dilation=dil), conv_bn_relu(h, h, dilation=dil),
                                        nn.Conv2d(h, 1, 3, 1, 1))
         self.fam2 = nn.Conv2d(2 if cfg.lsb else 1, 1, 1) if cfg.fam else None
         cd = c + (1 if cfg.fam else 0)
-        self.disp_head = nn.Sequential(nn.Sequential(Deformable(cd, h), nn.BatchNorm2d(h), nn.ReLU(inplace=True)),
+        self.disp_head = nn.Sequential(nn.Sequential(Deformable(cd, h, cfg.deform_in), nn.BatchNorm2d(h),
+                                                     nn.ReLU(inplace=True)),
                                        conv_bn_relu(h, h), conv_bn_relu(h, h), nn.Conv2d(h, 4, 1))
         # Heads below the output resolution: displacements upsampled by a transposed conv (Lite's),
         # root and line maps bilinearly. The hourglass's maps stay at 1/4.
@@ -540,3 +552,71 @@ def create_model(name: str = "tiny", **overrides) -> TPLSD:
 
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
+
+
+@torch.no_grad()
+def deformable_moments(model: nn.Module, batches) -> Dict[str, torch.Tensor]:
+    """The second moment ``E[x x^T]`` over pixels (channels by channels) of what each
+    :class:`Deformable` of ``model`` reads, over the input ``batches`` (run in eval mode)."""
+    sums: Dict[str, torch.Tensor] = {}
+    counts: Dict[str, int] = {}
+
+    def hook(name):
+        def record(_module, args):
+            x = args[0].transpose(0, 1).reshape(args[0].shape[1], -1).double()
+            sums[name] = sums.get(name, 0) + x @ x.T
+            counts[name] = counts.get(name, 0) + x.shape[1]
+        return record
+
+    handles = [m.register_forward_pre_hook(hook(n)) for n, m in model.named_modules() if isinstance(m, Deformable)]
+    was = model.training
+    try:
+        model.eval()
+        for x in batches:
+            model(x)
+    finally:
+        model.train(was)
+        for h in handles:
+            h.remove()
+    return {n: (sums[n] / counts[n]).float() for n in sums}
+
+
+@torch.no_grad()
+def reduce_deformables(full: "TPLSD", reduced: "TPLSD", moments: Optional[Dict[str, torch.Tensor]] = None) -> None:
+    """Start ``reduced`` (``cfg.deform_in`` = r) from ``full``, the same network whose deformable
+    convs read their whole input: everything else is copied, and each deformable layer gets the
+    rank-r projection that best keeps what its offset conv and its deformable conv compute. The
+    two filter banks, stacked as (outputs x taps) by input channels and each scaled to unit norm,
+    are factored by SVD; with ``moments`` (:func:`deformable_moments` of ``full``) in the norm
+    those inputs give them, else in the plain Frobenius norm. At r = the input width the result
+    is exact. ``ValueError`` if the two networks differ in anything else."""
+    if {**asdict(full.cfg), "deform_in": 0} != {**asdict(reduced.cfg), "deform_in": 0} or full.cfg.deform_in:
+        raise ValueError(f"reduce_deformables: needs a network without deform_in and the same with it, got "
+                         f"{full.cfg} / {reduced.cfg}")
+    mods = dict(reduced.named_modules())
+    deform = {n for n, m in full.named_modules() if isinstance(m, Deformable)}
+    missing = reduced.load_state_dict({k: v for k, v in full.state_dict().items() if k.rsplit(".", 2)[0] not in deform},
+                                      strict=False).missing_keys
+    if any(k.rsplit(".", 2)[0] not in deform for k in missing):
+        raise AssertionError(f"reduce_deformables: not copied: {[k for k in missing if k.rsplit('.', 2)[0] not in deform]}")
+    for name, src in full.named_modules():
+        if not isinstance(src, Deformable):
+            continue
+        dst = mods[name]
+        assert isinstance(dst, Deformable) and dst.reduce is not None
+        r, cin = dst.reduce.weight.shape[:2]
+        if moments is not None and name in moments:
+            lam, q = torch.linalg.eigh(moments[name].double())
+            lam = lam.clamp_min(1e-8 * float(lam.max()))
+            root, inv = q @ torch.diag(lam.sqrt()) @ q.T, q @ torch.diag(lam.rsqrt()) @ q.T
+        else:
+            root = inv = torch.eye(cin, dtype=torch.float64)
+        banks = [src.conv.weight.double(), src.offset.weight.double()]
+        rows = [w.permute(0, 2, 3, 1).reshape(-1, cin) for w in banks]  # (out x taps) by in
+        stacked = torch.cat([m / m.norm() for m in rows]) @ root
+        basis = torch.linalg.svd(stacked, full_matrices=False).Vh[:r].T  # (in, r), in the whitened space
+        dst.reduce.weight.copy_((basis.T @ inv).float().view(r, cin, 1, 1))
+        for w, m, layer in zip(banks, rows, (dst.conv, dst.offset)):
+            b = (m @ root @ basis).view(w.shape[0], 3, 3, r).permute(0, 3, 1, 2)
+            layer.weight.copy_(b.float())
+        cast(torch.Tensor, dst.offset.bias).copy_(cast(torch.Tensor, src.offset.bias))

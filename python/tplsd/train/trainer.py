@@ -17,6 +17,7 @@ The run directory gets:
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 from collections import Counter
 import math
@@ -24,7 +25,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Union
+from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Union, cast
 
 import numpy as np
 import torch
@@ -32,9 +33,9 @@ import torch
 from .. import metrics as M
 from ..codec import decode_batch
 from .data import Augment, EpochSampler, LineDataset, MixDataset, SynthDataset, collate
-from .export import freeze_batchnorms, load_onnx_weights
+from .export import fold_batchnorms, freeze_batchnorms, load_onnx_weights
 from .losses import distill_loss, tplsd_loss
-from .models import MlsdTiny, create_model, pretrained_parts
+from .models import TPLSD, MlsdTiny, create_model, deformable_moments, pretrained_parts, reduce_deformables
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -172,16 +173,34 @@ def build_model(cfg: Dict[str, Any]):
     return create_model(cfg["model"]["name"], input_size=int(cfg["model"]["input_size"]), **cfg["model"]["options"])
 
 
-def init_weights(model: torch.nn.Module, path: os.PathLike) -> List[str]:
+def init_weights(model: torch.nn.Module, path: os.PathLike,
+                 inputs: Optional[Callable[[], Iterable[torch.Tensor]]] = None) -> List[str]:
     """Load the weights of checkpoint ``path`` (from :func:`train`), or of an ONNX file from
     ``tplsd export`` such as the packaged default model, into ``model`` to fine-tune it: a fresh
     optimiser, schedule and epoch count, unlike ``--resume``. Returns the batch norms to keep
     frozen: for an ONNX file those the exporter folded into convolutions
     (:func:`tplsd.train.export.load_onnx_weights`), for a checkpoint those it kept frozen (a run
-    that itself started from an ONNX file)."""
+    that itself started from an ONNX file).
+
+    A ``model`` with ``deform_in`` (a 1x1 projection before each deformable conv) starts from a
+    file without it by factoring each deformable layer (:func:`tplsd.train.models.reduce_deformables`),
+    in the norm of what it reads on the batches ``inputs()`` returns (else the plain one); every
+    batch norm that follows a convolution is then folded and frozen, from a checkpoint as from an
+    exported file."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"model.init = {str(path)!r}: no such checkpoint or ONNX file")
+    if isinstance(model, TPLSD) and model.cfg.deform_in and "disp_head.0.0.reduce.weight" not in _weight_names(path):
+        # The file's deformable convs read their whole input: start from its network, its batch norms
+        # folded and frozen as an exported file has them (so that a checkpoint and its export start
+        # the same), and factor each deformable layer through a projection (models.reduce_deformables),
+        # in the norm of the inputs it reads on `inputs`.
+        full = TPLSD(dataclasses.replace(model.cfg, deform_in=0))
+        frozen = init_weights(full, path)
+        if path.suffix.lower() != ".onnx":
+            frozen = list(dict.fromkeys(fold_batchnorms(full) + frozen))
+        reduce_deformables(full, model, deformable_moments(full, inputs()) if inputs is not None else None)
+        return frozen
     if path.suffix.lower() == ".onnx":
         try:
             return load_onnx_weights(model, path)
@@ -193,6 +212,28 @@ def init_weights(model: torch.nn.Module, path: os.PathLike) -> List[str]:
     except RuntimeError as e:  # torch lists the missing, unexpected and mis-shaped weights
         raise ValueError(f"model.init = {str(path)!r} does not fit the configured model: {str(e)[:1000]}") from None
     return list(ckpt.get("frozen_bn", []))
+
+
+def _first_images(cfg: Dict[str, Any], seed: int, mcfg, count: int = 32, batch: int = 8) -> List[torch.Tensor]:
+    """The images of the first ``count`` training samples (augmented as in epoch 0), in batches:
+    what :func:`init_weights` measures a deformable layer's inputs on when it factors one."""
+    data = _dataset(cfg, "train", seed, mcfg.stride, mcfg.spec)
+    n = min(count, len(data))
+    return [cast(torch.Tensor, collate([data[i] for i in range(k, min(k + batch, n))])["image"]) for k in range(0, n, batch)]
+
+
+def _weight_names(path: Path) -> List[str]:
+    """The names of the weights in checkpoint or ONNX file ``path``, as the model's state dict
+    names them (an exported file's ``model.`` prefix dropped); empty when it cannot be read (the
+    loader then names the file and the error)."""
+    try:
+        if path.suffix.lower() == ".onnx":
+            import onnx
+
+            return [t.name[len("model."):] for t in onnx.load(str(path)).graph.initializer if t.name.startswith("model.")]
+        return list(read_checkpoint(path)["model"])
+    except Exception:
+        return []
 
 
 def _augment(cfg, overrides=None) -> Augment:
@@ -402,7 +443,7 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
         torch.set_rng_state(ckpt["torch_rng"])
         frozen = list(ckpt.get("frozen_bn", []))
     elif cfg["model"]["init"]:
-        frozen = init_weights(model, cfg["model"]["init"])
+        frozen = init_weights(model, cfg["model"]["init"], lambda: _first_images(cfg, seed, model.cfg))
     else:
         frozen = []
     if resume is None and cfg["model"]["encoder_init"]:
