@@ -188,7 +188,7 @@ def test_detector_defaults_to_the_packaged_model_and_detections_print_and_compar
     det = tplsd.Detector()
     assert det.spec["family"] == tplsd.Detector(tplsd.default_model_path()).spec["family"]
     a, b = det(EXAMPLE), det(EXAMPLE)
-    assert a == b and a != det(EXAMPLE, threshold=0.9)
+    assert a == b and a != det(EXAMPLE, threshold=det.spec["decode"]["threshold"] / 2)  # more segments
     text = repr(a)
     assert len(text) < 120 and "segments" in text and str(len(a)) in text
 
