@@ -412,6 +412,11 @@ def test_deformable_layers_factor_through_a_projection(tmp_path):
             starts[name] = (frozen, m.eval()(x))
     assert starts["f.pt"][0] == starts["f.onnx"][0] and "root_head.1.1" in starts["f.pt"][0]
     assert all(torch.allclose(starts["f.pt"][1][k], starts["f.onnx"][1][k], atol=1e-4) for k in a)
+    # train() factors with the moments of its own first training samples
+    train(small(1, f"model.init='{tmp_path / 'f.pt'}'", "model.options.head=8", "model.options.deform_in=4",
+                "run.max_steps=1"), tmp_path / "t", progress=False)
+    ck = torch.load(tmp_path / "t" / "last.pt", weights_only=False)
+    assert ck["model"]["disp_head.0.0.reduce.weight"].shape == (4, cin, 1, 1) and ck["frozen_bn"] == starts["f.pt"][0]
     # a file that already has the projection loads as it is
     torch.save({"model": measured.state_dict(), "config": {}}, tmp_path / "r.pt")
     again = create_model("tiny", input_size=64, head=8, deform_in=4)

@@ -214,10 +214,10 @@ def init_weights(model: torch.nn.Module, path: os.PathLike,
     return list(ckpt.get("frozen_bn", []))
 
 
-def _first_images(cfg: Dict[str, Any], seed: int, mcfg, count: int = 32, batch: int = 8) -> List[torch.Tensor]:
-    """The images of the first ``count`` training samples (augmented as in epoch 0), in batches:
-    what :func:`init_weights` measures a deformable layer's inputs on when it factors one."""
-    data = _dataset(cfg, "train", seed, mcfg.stride, mcfg.spec)
+def _first_images(data, count: int = 32, batch: int = 8) -> List[torch.Tensor]:
+    """The images of the first ``count`` samples of ``data`` (the training set, augmented as in
+    epoch 0), in batches: what :func:`init_weights` measures a deformable layer's inputs on when
+    it factors one."""
     n = min(count, len(data))
     return [cast(torch.Tensor, collate([data[i] for i in range(k, min(k + batch, n))])["image"]) for k in range(0, n, batch)]
 
@@ -429,6 +429,7 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
     amp = bool(run["amp"]) and cuda
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
     epoch, pos, step, best = 0, 0, 0, -1.0
+    train_set = _dataset(cfg, "train", seed, model.cfg.stride, model.cfg.spec)  # before init: it may read samples
     if resume is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
@@ -443,7 +444,7 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
         torch.set_rng_state(ckpt["torch_rng"])
         frozen = list(ckpt.get("frozen_bn", []))
     elif cfg["model"]["init"]:
-        frozen = init_weights(model, cfg["model"]["init"], lambda: _first_images(cfg, seed, model.cfg))
+        frozen = init_weights(model, cfg["model"]["init"], lambda: _first_images(train_set))
     else:
         frozen = []
     if resume is None and cfg["model"]["encoder_init"]:
@@ -460,7 +461,6 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local] if cuda else None)
 
-    train_set = _dataset(cfg, "train", seed, model.cfg.stride, model.cfg.spec)
     val_set = _dataset(cfg, "val", seed, model.cfg.stride, model.cfg.spec) if cfg["data"]["val"] and main else None
     bs = int(cfg["optim"]["batch_size"])
     sampler = EpochSampler(len(train_set), seed=seed, rank=rank, world=world)
