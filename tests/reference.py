@@ -205,8 +205,8 @@ def merge(segs, tol, weight, angle_deg=3.0):
 
 
 def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold=0.25, top_k=None,
-           min_length=0.0, snap_reach=0.0, extend_tau=0.0, trim_tau=0.0, merge_tol=0.0, merge_weight=0.2,
-           scale=(1.0, 1.0), clip=True, canonical=True, nms=nms_keep):
+           min_length=0.0, length_scale=0.0, snap_reach=0.0, extend_tau=0.0, trim_tau=0.0, merge_tol=0.0,
+           merge_weight=0.2, scale=(1.0, 1.0), clip=True, canonical=True, nms=nms_keep):
     """TP-LSD / M-LSD decoding, step by step."""
     root = root.astype(np.float32)
     f = sigmoid if logits else (lambda a: a.astype(np.float32))
@@ -221,21 +221,31 @@ def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold
     idx = idx[order]
     if top_k is not None:
         idx = idx[:top_k]
-    segs = []
+    found = []
     for i in idx:
         r, c = divmod(int(i), w)
         d = disp_chw[:, r, c].astype(np.float32)
-        if min_length > 0 and np.sqrt((d[0] - d[2]) ** 2 + (d[1] - d[3]) ** 2) <= min_length:
+        length = np.sqrt((d[0] - d[2]) ** 2 + (d[1] - d[3]) ** 2)
+        if min_length > 0 and length <= min_length:
             continue
+        s = flat[i]
+        if length_scale > 0:  # the score times 1 - exp(-length / length_scale), in float64
+            s = np.float32(np.float64(s) * -np.expm1(-np.float64(length) / np.float64(np.float32(length_scale))))
+            if not s > threshold:
+                continue
         x, y = np.float32(c), np.float32(r)
-        m = [x + d[0], y + d[1], x + d[2], y + d[3]]  # map pixels
+        found.append(([x + d[0], y + d[1], x + d[2], y + d[3]], s))  # map pixels
+    if length_scale > 0:
+        found.sort(key=lambda t: -t[1])  # stable: ties keep the peaks' order
+    segs = []
+    for m, s in found:
         if snap_reach > 0:
             m = snap(m, f(line), snap_reach)
         if extend_tau > 0:
             m = extend(m, f(line), extend_tau)
         if trim_tau > 0:
             m = trim(m, f(line), trim_tau)
-        segs.append((m, flat[i]))
+        segs.append((m, s))
     if merge_tol > 0:
         segs = merge(segs, merge_tol, merge_weight)
     lines, scores = [], []

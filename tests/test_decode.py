@@ -26,6 +26,8 @@ CONFIGS = [
     dict(alpha=1.0, nms_kernel=7, threshold=0.0, scale=(2.5, 1.5), clip=False),
     dict(alpha=0.3, nms_kernel=1, threshold=0.5, top_k=7, canonical_order=False),
     dict(logits=True, threshold=0.6, scale=3.0),
+    dict(alpha=0.0, nms_kernel=3, threshold=0.1, length_scale=1.5),  # the default model's kind of decoding
+    dict(threshold=0.3, top_k=20, min_length=2.0, length_scale=6.0, scale=(2.0, 3.0)),
 ]
 
 
@@ -33,6 +35,7 @@ def _ref_kwargs(cfg):
     s = cfg.get("scale", 1.0)
     return dict(alpha=cfg.get("alpha", 0.5), logits=cfg.get("logits", False), k=cfg.get("nms_kernel", 5),
                 threshold=cfg.get("threshold", 0.25), top_k=cfg.get("top_k"), min_length=cfg.get("min_length", 0.0),
+                length_scale=cfg.get("length_scale", 0.0),
                 scale=s if isinstance(s, tuple) else (s, s), clip=cfg.get("clip", True),
                 canonical=cfg.get("canonical_order", True))
 

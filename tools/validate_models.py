@@ -10,7 +10,7 @@ rendered at 320, once as rendered ("plain") and once zoomed in 1.6 to 3x as the 
 to 8 zoom their scenes ("zoomed": a random crop per scene, the same for every model). Each is
 decoded twice at threshold 0.01, so that the metrics see the whole precision-recall curve: as its
 spec decodes ("spec") and with ``dedupe`` and every refinement (``refine``) off ("raw"; both keep
-the spec's peaks: PFM's alpha, NMS, top-K and length filter).
+the spec's peaks and scores: PFM's alpha, NMS, top-K, the length filter and ``length_scale``).
 ``--photos LABELS.json --photos-images DIR`` adds a set of real photos with teacher labels (a
 recipe's validation split: the photos chosen by file name that no stage trains on).
 ``--option KEY=VALUE`` adds decoder options to the "spec" decoding of every model (a field of
@@ -37,9 +37,9 @@ VAL_SEED = 1_000_000_000
 ZOOM = (1.6, 3.0)
 FH_THRESHOLDS = [round(0.01 * i, 2) for i in range(1, 100)]
 # "raw": what the spec does after the peaks are found and scored is turned off; how they are found
-# and scored (PEAKS: PFM's alpha, NMS, top-K, the length filter) is the spec's in both decodings.
+# and scored (PEAKS: PFM's alpha, NMS, top-K, the length filter and length_scale) is the spec's in both decodings.
 RAW = {"dedupe": 0.0, "refine": {"snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0}}
-PEAKS = ("alpha", "nms_kernel", "top_k", "min_length")
+PEAKS = ("alpha", "nms_kernel", "top_k", "min_length", "length_scale")
 
 
 def scenes(count: int):

@@ -18,6 +18,7 @@ fuzz_target!(|data: &[u8]| {
     cfg.threshold = b.value();
     cfg.top_k = if b.u8() % 2 == 0 { None } else { Some(b.u8() as usize) };
     cfg.min_length = b.value();
+    cfg.length_scale = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
     cfg.dedupe = b.value().abs() % 8.0;
     cfg.refine.snap_px = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
     cfg.refine.extend_min_line = if b.u8() % 3 == 0 { b.value() } else { 0.0 };

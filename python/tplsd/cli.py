@@ -479,6 +479,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--top-k", type=_positive_int, help="keep at most K segments per image (default: the spec's)")
     d.add_argument("--min-length", type=_number, help="drop segments not longer than this, in map pixels "
                                                     "(default: the spec's)")
+    d.add_argument("--length-scale", type=_number, metavar="S", help="rank short segments lower: scores times "
+                                                                   "1 - exp(-length / S), length in map pixels, "
+                                                                   "0 = off (default: the spec's)")
     d.add_argument("--dedupe", type=_number, metavar="D", help="drop segments whose endpoints both lie within D map "
                                                              "pixels of a better one, 0 = off (default: the spec's)")
     _add_refine_flags(d, stored=False)
@@ -563,6 +566,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="store instead the threshold at the best sF10 on the checkpoint's validation set")
     x.add_argument("--top-k", type=_positive_int, help="default maximum number of segments stored in the spec")
     x.add_argument("--min-length", type=_number, help="default minimum length (map pixels) stored in the spec")
+    x.add_argument("--length-scale", type=_number, metavar="S", help="length_scale stored in the spec, also used by "
+                                                                   "--calibrate: scores times 1 - exp(-length / S), "
+                                                                   "length in map pixels (default 0 = off)")
     x.add_argument("--dedupe", type=_number, help="default dedupe distance (map pixels) stored in the spec, also used by "
                                                 "--calibrate: drop segments lying on a better one (default 0 = off)")
     _add_refine_flags(x, stored=True)

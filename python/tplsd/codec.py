@@ -67,6 +67,8 @@ class DecodeOptions(TypedDict, total=False):
     - ``threshold`` keep peaks with score > threshold (tplsd 0.25, mlsd 0.1)
     - ``top_k`` keep at most this many peaks, before the length filter (tplsd None, mlsd 200)
     - ``min_length`` drop segments not longer than this, in map pixels (tplsd 0 = off, mlsd 20)
+    - ``length_scale`` rank short segments lower: each score times ``1 - exp(-length /
+      length_scale)``, the length in map pixels; ``threshold`` applies to this score (0 = off)
     - ``dedupe`` drop a segment whose endpoints both lie within this many map pixels of a
       better segment kept, a duplicate or a piece of it (0 = off; for models trained with
       ``encode(..., along_radius > 0)``, whose roots along a segment all point at its ends)
@@ -82,6 +84,7 @@ class DecodeOptions(TypedDict, total=False):
     threshold: Optional[float]
     top_k: Optional[int]
     min_length: Optional[float]
+    length_scale: Optional[float]
     dedupe: Optional[float]
     refine: Optional[Refine]
     scale: Optional[Scale]

@@ -20,6 +20,11 @@ pub struct DecodeConfig {
     pub top_k: Option<usize>,
     /// When positive, drop segments whose length in map pixels is not greater than this.
     pub min_length: f32,
+    /// When positive, rank short segments lower (not in the paper): each score is multiplied by
+    /// `1 - exp(-length / length_scale)`, the length in map pixels from the displacements (a
+    /// segment `length_scale` long keeps 63% of its score, one three times as long 95%). Segments
+    /// are then re-ranked, and `threshold` applies to this score. 0 disables it (TP-LSD, M-LSD).
+    pub length_scale: f32,
     /// When positive, drop a segment whose two endpoints both lie within this many map pixels of
     /// a higher-scored segment kept: a duplicate, or a piece of it. For models trained with
     /// displacement targets along the whole segment (`EncodeConfig::along_radius`), whose roots
@@ -105,6 +110,7 @@ impl DecodeConfig {
             threshold: 0.25,
             top_k: None,
             min_length: 0.0,
+            length_scale: 0.0,
             dedupe: 0.0,
             refine: Refine::OFF,
             scale: [1.0, 1.0],
@@ -160,6 +166,7 @@ impl DecodeConfig {
             return Err(Error::InvalidValue("threshold is NaN".into()));
         }
         non_negative("min_length", self.min_length)?;
+        non_negative("length_scale", self.length_scale)?;
         non_negative("dedupe", self.dedupe)?;
         let r = &self.refine;
         non_negative("refine.snap_px", r.snap_px)?;
@@ -202,6 +209,8 @@ mod tests {
             ("alpha", DecodeConfig { alpha: -1.0, ..base.clone() }),
             ("threshold", DecodeConfig { threshold: f32::NAN, ..base.clone() }),
             ("min_length", DecodeConfig { min_length: f32::INFINITY, ..base.clone() }),
+            ("length_scale", DecodeConfig { length_scale: -1.0, ..base.clone() }),
+            ("length_scale", DecodeConfig { length_scale: f32::NAN, ..base.clone() }),
             ("dedupe", DecodeConfig { dedupe: -0.5, ..base.clone() }),
             ("refine.snap_px", DecodeConfig { refine: Refine { snap_px: f32::NAN, ..Refine::OFF }, ..base.clone() }),
             (

@@ -8,7 +8,9 @@
 //! 3. peaks with score > `threshold` are ranked by descending score, ties by ascending row-major
 //!    index, and the first `top_k` kept;
 //! 4. each peak `(c, r)` gives `start = (c, r) + disp[0..2]`, `end = (c, r) + disp[2..4]` in map
-//!    pixels; segments not longer than `min_length` map pixels are dropped;
+//!    pixels; segments not longer than `min_length` map pixels are dropped; with `length_scale > 0`
+//!    (not in the paper) each score is multiplied by `1 - exp(-length / length_scale)`, those not
+//!    above `threshold` are dropped and the rest re-ranked (stable: ties keep the peaks' order);
 //! 5. with a line map and [`Refine`]'s `snap_px`, `extend_min_line` or `trim_min_line` on (not in
 //!    the paper), each segment is moved sideways onto the line map's ridge, its ends grown along
 //!    the ridge, and ends past the ridge pulled back, in that order;
@@ -65,7 +67,7 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
     }
     let channels = [0, 1, 2, 3].map(|c| maps.disp.index_axis(Axis(0), c));
     let reach_limit = 2.0 * ((w * w + h * h) as f32).sqrt();
-    let mut kept: Vec<Segment> = Vec::with_capacity(keys.len()); // in map pixels, best first
+    let mut found: Vec<Segment> = Vec::with_capacity(keys.len()); // in map pixels, best first
     for &key in &keys {
         let (row, col) = (key_index(key) / w, key_index(key) % w);
         let d = channels.each_ref().map(|ch| ch[[row, col]]);
@@ -73,11 +75,26 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
             return Err(Error::NonFinite(format!("displacement at row {row}, column {col} is {d:?}")));
         }
         // Length from the displacements, as M-LSD computes it, so that the filter matches exactly.
-        if cfg.min_length > 0.0 && ((d[0] - d[2]).powi(2) + (d[1] - d[3]).powi(2)).sqrt() <= cfg.min_length {
+        let length = ((d[0] - d[2]).powi(2) + (d[1] - d[3]).powi(2)).sqrt();
+        if cfg.min_length > 0.0 && length <= cfg.min_length {
             continue;
         }
+        let mut score = key_score(key);
+        if cfg.length_scale > 0.0 {
+            // In f64, so that the reference's numpy gives the same f32 (its f32 exp may differ by an ulp).
+            score = (score as f64 * -(-(length as f64) / cfg.length_scale as f64).exp_m1()) as f32;
+            if score <= cfg.threshold {
+                continue;
+            }
+        }
         let (x, y) = (col as f32, row as f32);
-        let mut m = Segment::new(x + d[0], y + d[1], x + d[2], y + d[3], key_score(key)); // map pixels
+        found.push(Segment::new(x + d[0], y + d[1], x + d[2], y + d[3], score)); // map pixels
+    }
+    if cfg.length_scale > 0.0 {
+        found.sort_by(|a, b| b.score.total_cmp(&a.score)); // stable
+    }
+    let mut kept: Vec<Segment> = Vec::with_capacity(found.len()); // in map pixels, best first
+    for mut m in found {
         // The refinements sample along the segment, so their time grows with its length: one
         // longer than twice the map's diagonal cannot follow the map's ridge and is left as it is
         // (a displacement of 1e7 took seconds in snap, found by fuzzing).
@@ -235,6 +252,29 @@ mod tests {
         let m = Maps::new(root.view(), disp.view(), None).unwrap();
         assert!(decode(&m, &DecodeConfig { nms_kernel: 4, ..Default::default() }).is_err());
         assert!(DecodeConfig::preset("nope").is_err());
+    }
+
+    #[test]
+    fn length_scale_ranks_short_segments_lower_and_thresholds_the_new_score() {
+        // A 2-pixel segment scored 0.9 and a 10-pixel one scored 0.8: with length_scale 2 their
+        // scores are 0.9 * (1 - e^-1) = 0.569 and 0.8 * (1 - e^-5) = 0.795, so the long one comes
+        // first, and a threshold of 0.6 drops the short one.
+        let mut root = Array2::<f32>::zeros((16, 16));
+        root[[4, 4]] = 0.9;
+        root[[10, 8]] = 0.8;
+        let mut disp = Array3::<f32>::zeros((4, 16, 16));
+        (disp[[0, 4, 4]], disp[[2, 4, 4]]) = (-1.0, 1.0);
+        (disp[[0, 10, 8]], disp[[2, 10, 8]]) = (-5.0, 5.0);
+        let m = Maps::new(root.view(), disp.view(), None).unwrap();
+        let cfg = DecodeConfig { threshold: 0.1, ..DecodeConfig::tplsd() };
+        let plain = decode(&m, &cfg).unwrap();
+        assert_eq!(plain.iter().map(|s| s.score).collect::<Vec<_>>(), [0.9, 0.8]);
+        let weighted = decode(&m, &DecodeConfig { length_scale: 2.0, ..cfg.clone() }).unwrap();
+        let want = [0.8 * (1.0 - (-5.0f64).exp()), 0.9 * (1.0 - (-1.0f64).exp())].map(|v| v as f32);
+        assert_eq!(weighted.iter().map(|s| s.score).collect::<Vec<_>>(), want);
+        assert_eq!((weighted[0].start, weighted[1].start), (plain[1].start, plain[0].start));
+        let strict = decode(&m, &DecodeConfig { length_scale: 2.0, threshold: 0.6, ..cfg }).unwrap();
+        assert_eq!(strict, weighted[..1]);
     }
 
     #[test]
