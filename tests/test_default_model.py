@@ -14,9 +14,10 @@ import tplsd.metrics as M
 from tplsd.cli import main
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
-# no dedupe and no refinement (snap_px, extend_min_line, trim_min_line, merge_px; merge_weight 0.2)
-DECODING = {"dedupe": 0.0, "refine": {"snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
-                                      "merge_weight": pytest.approx(0.2)}}
+# no length_scale, no dedupe and no refinement (snap_px, extend_min_line, trim_min_line, merge_px; merge_weight 0.2)
+DECODING = {"length_scale": 0.0, "dedupe": 0.0,
+            "refine": {"snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
+                       "merge_weight": pytest.approx(0.2)}}
 # The previous default model on the 49 images, from its model card.
 PREVIOUS = {"sAP10": 39.7, "LAP": 41.2, "FH": 0.737}  # the three-stage `mobile-mlsd` model at 320, shipped before (MODEL_CARD.md)
 
@@ -28,7 +29,7 @@ def test_default_model_is_packaged_and_small():
     assert det.spec["family"] == "tplsd-default" and det.input_size == (352, 352)
     assert det.spec["resize"] == "area" and det.spec["color"] == "rgb"  # the `mobile` preprocessing
     d = det.spec["decode"]
-    assert {"dedupe": d["dedupe"], "refine": d["refine"]} == DECODING  # MODEL_CARD.md, "Decoding"
+    assert {k: d[k] for k in DECODING} == DECODING  # MODEL_CARD.md, "Decoding"
     assert d["alpha"] == 0.0 and d["nms_kernel"] == 3  # chosen on the validation split
     assert d["threshold"] == pytest.approx(0.904, abs=1e-3)  # the best sF10 on the validation split
     assert sorted(q.name for q in p.parent.iterdir()) == ["default.onnx"]  # self-contained, nothing stale beside it
