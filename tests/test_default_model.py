@@ -19,7 +19,7 @@ DECODING = {"length_scale": 0.0, "dedupe": 0.0,
             "refine": {"snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
                        "merge_weight": pytest.approx(0.2)}}
 # The previous default model on the 49 images, from its model card.
-PREVIOUS = {"sAP10": 39.7, "LAP": 41.2, "FH": 0.737}  # the three-stage `mobile-mlsd` model at 320, shipped before (MODEL_CARD.md)
+PREVIOUS = {"sAP10": 42.2, "LAP": 43.0, "FH": 0.740}  # the four-stage `mobile-mlsd` model at 352, shipped before (MODEL_CARD.md)
 
 
 def test_default_model_is_packaged_and_small():
@@ -31,7 +31,7 @@ def test_default_model_is_packaged_and_small():
     d = det.spec["decode"]
     assert {k: d[k] for k in DECODING} == DECODING  # MODEL_CARD.md, "Decoding"
     assert d["alpha"] == 0.0 and d["nms_kernel"] == 3  # chosen on the validation split
-    assert d["threshold"] == pytest.approx(0.904, abs=1e-3)  # the best sF10 on the validation split
+    assert d["threshold"] == pytest.approx(0.914, abs=1e-3)  # the best sF10 on the validation split
     assert sorted(q.name for q in p.parent.iterdir()) == ["default.onnx"]  # self-contained, nothing stale beside it
 
 
@@ -45,7 +45,7 @@ def test_detect_without_a_model_uses_the_default():
     full = tplsd.detect(EXAMPLES / "room.png", threshold=0.01)
     rep = M.evaluate([{"filename": "room.png", "lines": full.lines, "scores": full.scores}], example_gt(),
                      metrics=("sap",))
-    assert rep["sAP10"] > 55, rep["sAP10"]  # 58.1 when the model was made (the previous one: 61.1)
+    assert rep["sAP10"] > 55, rep["sAP10"]  # 59.9 when the model was made (the previous one: 58.1)
 
 
 def test_cli_detect_without_model(tmp_path, capsys):
@@ -83,7 +83,7 @@ def test_default_model_beats_lsd_and_the_previous_default_on_real_images(shared)
         rep[name] = {k: r[k] for k in ("sAP10", "LAP", "FH")}
     assert all(rep["ours"][k] > rep["lsd"][k] for k in ("sAP10", "LAP", "FH")), rep
     assert all(rep["ours"][k] > PREVIOUS[k] for k in ("sAP10", "LAP", "FH")), rep
-    band = {"sAP10": 41.7, "LAP": 42.5, "FH": 0.738}  # measured: 42.2 / 43.0 / 0.740 (MODEL_CARD.md)
+    band = {"sAP10": 43.1, "LAP": 43.2, "FH": 0.742}  # measured: 43.6 / 43.5 / 0.744 (MODEL_CARD.md)
     assert all(rep["ours"][k] > band[k] for k in ("sAP10", "LAP", "FH")), rep
 
 

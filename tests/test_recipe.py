@@ -221,7 +221,7 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     # each stage is a full config (the toy recipe above covers a stage started from the previous one)
     cfgs = [stage_config(r, k, Path("o")) for k in range(len(r["stage"]))]
     pth = str(Path(shared) / "models" / "mlsd" / "mlsd_tiny_512_fp32.pth")
-    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd"] * 4
+    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd"] * 5
     assert cfgs[0]["model"]["encoder_init"] == pth and not cfgs[0]["distill"]["teacher"]
     # the second starts from the first (not from M-LSD's weights again), is taught by M-LSD tiny and
     # keeps the first's data and augmentation
@@ -235,6 +235,13 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     assert cfgs[3]["model"]["init"] == str(Path("o") / "distill-photos" / "last.pt")
     assert (cfgs[3]["model"]["options"], cfgs[3]["model"]["input_size"]) == ({"deform_in": 16}, 352)
     assert cfgs[3]["distill"] == cfgs[2]["distill"] and cfgs[3]["data"] == cfgs[2]["data"]
+    # the fifth trains the fourth's network on, at a third of its rate
+    assert cfgs[4]["model"]["init"] == str(Path("o") / "reduce" / "last.pt")
+    assert {k: v for k, v in cfgs[4].items() if k not in ("model", "optim", "run")} == \
+        {k: v for k, v in cfgs[3].items() if k not in ("model", "optim", "run")}
+    assert {k: v for k, v in cfgs[4]["model"].items() if k != "init"} == \
+        {k: v for k, v in cfgs[3]["model"].items() if k != "init"}
+    assert (cfgs[4]["optim"]["lr"], cfgs[4]["optim"]["epochs"]) == (1e-4, 3)
     assert r["export"]["input_size"] == 352
-    assert len({c["run"]["seed"] for c in cfgs}) == 4  # each stage draws its own samples
+    assert len({c["run"]["seed"] for c in cfgs}) == 5  # each stage draws its own samples
     assert main(["train", "--recipe", "default", "--config", "tiny"]) == 2
