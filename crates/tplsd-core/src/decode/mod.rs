@@ -67,7 +67,7 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
     }
     let channels = [0, 1, 2, 3].map(|c| maps.disp.index_axis(Axis(0), c));
     let reach_limit = 2.0 * ((w * w + h * h) as f32).sqrt();
-    let mut found: Vec<Segment> = Vec::with_capacity(keys.len()); // in map pixels, best first
+    let mut found: Vec<Segment> = Vec::with_capacity(keys.len()); // map pixels, peak order (re-ranked below)
     for &key in &keys {
         let (row, col) = (key_index(key) / w, key_index(key) % w);
         let d = channels.each_ref().map(|ch| ch[[row, col]]);
