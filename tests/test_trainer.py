@@ -424,6 +424,70 @@ def test_deformable_layers_factor_through_a_projection(tmp_path):
     assert all(torch.equal(v, measured.state_dict()[k]) for k, v in again.state_dict().items())
 
 
+def test_the_decoder_factors_through_narrower_convs(tmp_path, monkeypatch):
+    """factor_decoder: at full rank the factored decoder computes what the full one does; at a
+    lower rank the fitting steps bring its output closer to the full one's; model.init from a
+    checkpoint or from its exported file gives the same start and the same frozen batch norms
+    (renamed to the factored convs' own), and a file already factored loads as it is."""
+    from tplsd.train.export import export_onnx, load_onnx_weights
+    from tplsd.train.models import create_model, factor_decoder
+    from tplsd.train import trainer
+    from tplsd.train.trainer import init_weights
+
+    monkeypatch.setattr(trainer, "FACTOR_STEPS", 10)  # the fit itself is checked above it
+    torch.manual_seed(0)
+    full = create_model("mobile-mlsd", input_size=64).eval()
+    for m in full.modules():  # trained-looking, distinct statistics
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.5, 2.0), m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.2, 0.2)
+    x = torch.rand(4, 3, 64, 64) * 2 - 1
+    exact = create_model("mobile-mlsd", input_size=64, decoder_rank=[128, 64, 64, 64]).eval()
+    before, after = factor_decoder(full, exact, [x[:2], x[2:]])
+    assert before == after and before < 1e-8
+    with torch.no_grad():
+        a, b = full(x), exact(x)
+    assert all(torch.allclose(a[k], b[k], atol=1e-4, rtol=1e-4) for k in a)
+
+    narrow = create_model("mobile-mlsd", input_size=64, decoder_rank=[16, 8, 0, 8]).eval()
+    before, after = factor_decoder(full, narrow, [x[:2], x[2:]], steps=200)
+    assert 0 < after < 0.8 * before
+    assert narrow.decoder.block13.conv1[0].weight.shape == (16, 128, 3, 3)
+    assert narrow.decoder.block15.conv1[0].weight.shape == (64, 64, 3, 3)  # rank 0: left at full rank
+    with pytest.raises(ValueError, match="needs a network without decoder_rank"):
+        factor_decoder(full, create_model("mobile-mlsd", input_size=64, decoder_rank=[16, 8, 0, 8], head=8), [x])
+    with pytest.raises(ValueError, match="four ranks"):
+        create_model("mobile-mlsd", decoder_rank=[16, 8])
+    with pytest.raises(ValueError, match="four ranks"):
+        create_model("mobile-mlsd", decoder_rank=[16, 8, 0, 65])
+    with pytest.raises(ValueError, match="only M-LSD's decoder"):
+        create_model("mobile", decoder_rank=[16, 8, 8, 8])
+
+    torch.save({"model": full.state_dict(), "config": {}}, tmp_path / "f.pt")
+    export_onnx(full, tmp_path / "f.onnx")
+    starts = {}
+    for name in ("f.pt", "f.onnx"):
+        m = create_model("mobile-mlsd", input_size=64, decoder_rank=[16, 8, 0, 8])
+        frozen = init_weights(m, tmp_path / name, lambda count=32: [x[:2], x[2:]][: max(1, count // 32)])
+        with torch.no_grad():
+            starts[name] = (sorted(frozen), m.eval()(x))
+    assert starts["f.pt"][0] == starts["f.onnx"][0]
+    assert "decoder.block13.conv1.2" in starts["f.pt"][0] and "decoder.block15.conv1.1" in starts["f.pt"][0]
+    assert all(torch.allclose(starts["f.pt"][1][k], starts["f.onnx"][1][k], atol=1e-4) for k in a)
+    with pytest.raises(ValueError, match="needs input images"):
+        init_weights(create_model("mobile-mlsd", input_size=64, decoder_rank=[16, 8, 0, 8]), tmp_path / "f.pt")
+    # a factored file, checkpoint or exported, loads as it is
+    torch.save({"model": narrow.state_dict(), "config": {}}, tmp_path / "n.pt")
+    export_onnx(narrow, tmp_path / "n.onnx")
+    for name in ("n.pt", "n.onnx"):
+        again = create_model("mobile-mlsd", input_size=64, decoder_rank=[16, 8, 0, 8])
+        init_weights(again, tmp_path / name)
+        with torch.no_grad():
+            got, want = again.eval()(x), narrow(x)
+        assert all(torch.allclose(got[k], want[k], atol=1e-4) for k in want), name
+    assert load_onnx_weights(create_model("mobile-mlsd", input_size=64, decoder_rank=[16, 8, 0, 8]), tmp_path / "n.onnx")
+
+
 def test_the_packaged_model_loads_for_fine_tuning():
     """The default model's ONNX file rebuilds its network (MODEL_CARD.md) exactly: its maps are the detector's."""
     from tplsd.train.export import load_onnx_weights

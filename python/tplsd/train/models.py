@@ -21,7 +21,9 @@ and ``mobile-mlsd`` (the same encoder with TensorFlow's padding, as it was train
 tiny's own decoder, both loaded from its weights; only TP-LSD's heads start from scratch).
 Ablation switches: ``lsb``, ``fam``, ``mcm`` (the paper's Table 2 rows);
 PFM's alpha is a decoding setting. ``deform_in`` puts a 1x1 projection before each deformable
-convolution (:class:`Deformable`; :func:`reduce_deformables` starts one from a trained network).
+convolution (:class:`Deformable`; :func:`reduce_deformables` starts one from a trained network), and
+``decoder_rank`` computes the 3x3 convs of M-LSD's decoder at a lower rank (:func:`factor_decoder`
+starts them from a trained network).
 
 Outputs: ``{"root": (B, 1, h, w) in (0, 1), "disp": (B, 4, h, w) in output-map pixels,
 "line": (B, 1, h, w) in (0, 1)}`` with ``(h, w)`` the input size divided by ``cfg.stride``.
@@ -29,7 +31,7 @@ Outputs: ``{"root": (B, 1, h, w) in (0, 1), "disp": (B, 4, h, w) in output-map p
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Dict, List, Optional, Tuple, cast
 
 import torch
@@ -153,6 +155,9 @@ class ModelConfig:
     fam: bool = True  # feature attention: line (and root) maps fed back
     mcm: bool = True  # deformable + dilated convs in the root head (else plain 3x3 convs)
     deform_in: int = 0  # > 0: the deformable convs read a 1x1 projection of their input to this many channels
+    # mlsd_decoder only: ranks of the 3x3 convs of M-LSD's decoder (block13's two, block15's two; [] or 0: full), each
+    # then a 3x3 conv to that many channels and a 1x1 conv back (factor_decoder starts them from a trained network)
+    decoder_rank: List[int] = field(default_factory=list)
     input_size: int = 320
     arch: str = "unet"  # "unet" (ResNet encoder + decoder), "hourglass" or "mobile" (MobileNetV2 encoder)
     stacks: int = 2  # hourglass only
@@ -271,15 +276,26 @@ class MlsdFuse(nn.Module):
 
 
 class MlsdRefine(nn.Module):
-    """M-LSD's refining block (its ``BlockTypeB``): a residual 3x3 conv-BN-ReLU, then 3x3 to ``out``."""
+    """M-LSD's refining block (its ``BlockTypeB``): a residual 3x3 conv-BN-ReLU, then 3x3 to ``out``.
 
-    def __init__(self, cin: int, out: int):
+    ``ranks`` (one per conv) > 0: that 3x3 conv computes so many channels, which a 1x1 conv widens
+    back (about ``rank / width`` of the cost; :func:`factor_decoder` starts one from a trained
+    network)."""
+
+    def __init__(self, cin: int, out: int, ranks: Tuple[int, int] = (0, 0)):
         super().__init__()
-        self.conv1 = nn.Sequential(nn.Conv2d(cin, cin, 3, 1, 1), nn.BatchNorm2d(cin), nn.ReLU())
-        self.conv2 = nn.Sequential(nn.Conv2d(cin, out, 3, 1, 1), nn.BatchNorm2d(out), nn.ReLU())
+        self.conv1 = nn.Sequential(*_conv3x3(cin, cin, ranks[0]), nn.BatchNorm2d(cin), nn.ReLU())
+        self.conv2 = nn.Sequential(*_conv3x3(cin, out, ranks[1]), nn.BatchNorm2d(out), nn.ReLU())
 
     def forward(self, x):
         return self.conv2(self.conv1(x) + x)
+
+
+def _conv3x3(cin: int, out: int, rank: int) -> List[nn.Module]:
+    """A 3x3 conv, or with ``rank`` > 0 a 3x3 conv to ``rank`` channels and a 1x1 conv to ``out``."""
+    if not rank:
+        return [nn.Conv2d(cin, out, 3, 1, 1)]
+    return [nn.Conv2d(cin, rank, 3, 1, 1), nn.Conv2d(rank, out, 1)]
 
 
 class MlsdDecoder(nn.Module):
@@ -289,10 +305,14 @@ class MlsdDecoder(nn.Module):
 
     channels = 64
 
-    def __init__(self):
+    # the 3x3 convs ModelConfig.decoder_rank factors, in its order, and their output widths
+    factored = {"block13.conv1": 128, "block13.conv2": 64, "block15.conv1": 64, "block15.conv2": 64}
+
+    def __init__(self, ranks: Optional[List[int]] = None):
         super().__init__()
-        self.block12, self.block13 = MlsdFuse(64, 32, 64), MlsdRefine(128, 64)
-        self.block14, self.block15 = MlsdFuse(64, 24, 32), MlsdRefine(64, self.channels)
+        r = list(ranks or []) or [0] * 4
+        self.block12, self.block13 = MlsdFuse(64, 32, 64), MlsdRefine(128, 64, (r[0], r[1]))
+        self.block14, self.block15 = MlsdFuse(64, 24, 32), MlsdRefine(64, self.channels, (r[2], r[3]))
 
     def forward(self, f):
         y = self.block13(self.block12(f[3], f[2]))
@@ -459,6 +479,8 @@ class TPLSD(nn.Module):
         self.cfg = cfg
         if not cfg.decoder:
             raise ValueError(f"model {cfg.arch}: decoder needs at least one width, got {cfg.decoder}")
+        if any(cfg.decoder_rank) and not (cfg.arch == "mobile" and cfg.mlsd_decoder):
+            raise ValueError(f"decoder_rank {cfg.decoder_rank}: only M-LSD's decoder (mobile-mlsd) has it")
         if cfg.arch == "hourglass":
             self.encoder: nn.Module = StackedHourglass(cfg.decoder[0], cfg.stacks, cfg.depth)
             self.decoder: Optional[nn.Module] = None
@@ -473,7 +495,12 @@ class TPLSD(nn.Module):
                 if cfg.head_stride != 4 or cfg.decoder != [64]:
                     raise ValueError(f"mobile with mlsd_decoder: M-LSD's decoder ends at stride 4 with 64 channels "
                                      f"(head_stride 4, decoder [64]), got {cfg.head_stride} and {cfg.decoder}")
-                self.decoder = MlsdDecoder()
+                widths = list(MlsdDecoder.factored.values())
+                if cfg.decoder_rank and (len(cfg.decoder_rank) != 4
+                                         or not all(0 <= int(r) <= w for r, w in zip(cfg.decoder_rank, widths))):
+                    raise ValueError(f"decoder_rank {cfg.decoder_rank}: expected four ranks, for "
+                                     f"{', '.join(MlsdDecoder.factored)}, each 0 (full) to its width {widths}")
+                self.decoder = MlsdDecoder(cfg.decoder_rank)
                 deep = MlsdDecoder.channels
             else:
                 blocks, deep = [], ch[3]
@@ -620,3 +647,93 @@ def reduce_deformables(full: "TPLSD", reduced: "TPLSD", moments: Optional[Dict[s
             b = (m @ root @ basis).view(w.shape[0], 3, 3, r).permute(0, 3, 1, 2)
             layer.weight.copy_(b.float())
         cast(torch.Tensor, dst.offset.bias).copy_(cast(torch.Tensor, src.offset.bias))
+
+
+@torch.no_grad()
+def factor_decoder(full: "TPLSD", reduced: "TPLSD", batches, steps: int = 0) -> List[float]:
+    """Start ``reduced`` (with ``cfg.decoder_rank``) from ``full``, the same network at full rank:
+    everything else is copied, and each 3x3 conv of M-LSD's decoder with a rank r > 0 becomes a
+    3x3 conv to r channels and a 1x1 conv back, the best rank-r fit of what it computes on the
+    input ``batches`` (the principal components of its outputs over pixels: y ~ mean + U U^T
+    (y - mean), U the top r). At r = the width the result is exact. Then ``steps`` Adam steps
+    (lr 1e-3, one batch each, in turn) fit the factored convs to the full decoder's output on the
+    same batches, through the ReLUs and residuals that the components do not see. Returns the
+    decoder output's mean squared error before and after the steps. ``ValueError`` if the two
+    networks differ in anything else."""
+    if {**asdict(full.cfg), "decoder_rank": []} != {**asdict(reduced.cfg), "decoder_rank": []} \
+            or any(full.cfg.decoder_rank) or not any(reduced.cfg.decoder_rank):
+        raise ValueError(f"factor_decoder: needs a network without decoder_rank and the same with it, got "
+                         f"{full.cfg} / {reduced.cfg}")
+    ranks = {f"decoder.{c}": int(r) for c, r in zip(MlsdDecoder.factored, reduced.cfg.decoder_rank) if r}
+    src_mods, dst_mods = dict(full.named_modules()), dict(reduced.named_modules())
+
+    def renamed(key: str) -> str:  # a factored conv's batch norm moves from index 1 to 2
+        for c in ranks:
+            if key.startswith(c + ".1."):
+                return c + ".2." + key[len(c) + 3:]
+        return key
+
+    state = {renamed(k): v for k, v in full.state_dict().items() if not any(k.startswith(c + ".0.") for c in ranks)}
+    missing = reduced.load_state_dict(state, strict=False).missing_keys
+    if any(not any(k.startswith(c + ".") for c in ranks) for k in missing):
+        raise AssertionError(f"factor_decoder: not copied: {missing}")
+    sums: Dict[str, torch.Tensor] = {}
+    outer: Dict[str, torch.Tensor] = {}
+    counts: Dict[str, int] = {}
+
+    def hook(name):
+        def record(_module, _args, out):
+            y = out.transpose(0, 1).reshape(out.shape[1], -1).double()
+            sums[name] = sums.get(name, 0) + y.sum(1)
+            outer[name] = outer.get(name, 0) + y @ y.T
+            counts[name] = counts.get(name, 0) + y.shape[1]
+        return record
+
+    pairs: List[Tuple[List[torch.Tensor], torch.Tensor]] = []  # the decoder's inputs and output, per batch
+
+    def keep(_module, args, out):
+        pairs.append((list(args[0]), out))
+
+    handles = [src_mods[c + ".0"].register_forward_hook(hook(c)) for c in ranks]
+    handles.append(src_mods["decoder"].register_forward_hook(keep))
+    was = full.training
+    try:
+        full.eval()
+        for x in batches:
+            full(x)
+    finally:
+        full.train(was)
+        for h in handles:
+            h.remove()
+    for c, r in ranks.items():
+        src = cast(nn.Conv2d, src_mods[c + ".0"])
+        narrow, widen = cast(nn.Conv2d, dst_mods[c + ".0"]), cast(nn.Conv2d, dst_mods[c + ".1"])
+        mean = sums[c] / counts[c]
+        cov = outer[c] / counts[c] - torch.outer(mean, mean)
+        u = torch.linalg.eigh(cov).eigenvectors[:, -r:]  # (out, r): the top r components
+        narrow.weight.copy_(torch.einsum("or,oihw->rihw", u, src.weight.double()).float())
+        bias = cast(torch.Tensor, src.bias).double() if src.bias is not None else torch.zeros_like(mean)
+        cast(torch.Tensor, narrow.bias).copy_((u.T @ (bias - mean)).float())
+        widen.weight.copy_(u.float().view(*widen.weight.shape))
+        cast(torch.Tensor, widen.bias).copy_(mean.float())
+    decoder = cast(nn.Module, reduced.decoder)
+    params = [p for c in ranks for i in (0, 1) for p in dst_mods[f"{c}.{i}"].parameters()]
+
+    def error() -> float:
+        return sum(float(F.mse_loss(decoder(f), y)) for f, y in pairs) / len(pairs)
+
+    was = decoder.training
+    decoder.eval()  # its batch norms keep their statistics
+    before = error()
+    opt = torch.optim.Adam(params, lr=1e-3)
+    with torch.enable_grad():
+        for k in range(steps):
+            if k == (3 * steps) // 4:  # the last quarter at a tenth of the rate
+                opt.param_groups[0]["lr"] = 1e-4
+            f, y = pairs[k % len(pairs)]
+            opt.zero_grad()
+            F.mse_loss(decoder(f), y).backward()
+            opt.step()
+    after = error()
+    decoder.train(was)
+    return [before, after]

@@ -35,7 +35,8 @@ from ..codec import decode_batch
 from .data import Augment, EpochSampler, LineDataset, MixDataset, SynthDataset, collate
 from .export import fold_batchnorms, freeze_batchnorms, load_onnx_weights
 from .losses import distill_loss, tplsd_loss
-from .models import TPLSD, MlsdTiny, create_model, deformable_moments, pretrained_parts, reduce_deformables
+from .models import (TPLSD, MlsdDecoder, MlsdTiny, create_model, deformable_moments, factor_decoder, pretrained_parts,
+                     reduce_deformables)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -174,7 +175,7 @@ def build_model(cfg: Dict[str, Any]):
 
 
 def init_weights(model: torch.nn.Module, path: os.PathLike,
-                 inputs: Optional[Callable[[], Iterable[torch.Tensor]]] = None) -> List[str]:
+                 inputs: Optional[Callable[..., Iterable[torch.Tensor]]] = None) -> List[str]:
     """Load the weights of checkpoint ``path`` (from :func:`train`), or of an ONNX file from
     ``tplsd export`` such as the packaged default model, into ``model`` to fine-tune it: a fresh
     optimiser, schedule and epoch count, unlike ``--resume``. Returns the batch norms to keep
@@ -186,11 +187,28 @@ def init_weights(model: torch.nn.Module, path: os.PathLike,
     file without it by factoring each deformable layer (:func:`tplsd.train.models.reduce_deformables`),
     in the norm of what it reads on the batches ``inputs()`` returns (else the plain one); every
     batch norm that follows a convolution is then folded and frozen, from a checkpoint as from an
-    exported file."""
+    exported file. A ``model`` with ``decoder_rank`` starts from a file without it the same way,
+    by factoring the decoder's convs (:func:`tplsd.train.models.factor_decoder`) on
+    ``inputs(FACTOR_IMAGES)`` (the images of that many samples; required)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"model.init = {str(path)!r}: no such checkpoint or ONNX file")
-    if isinstance(model, TPLSD) and model.cfg.deform_in and "disp_head.0.0.reduce.weight" not in _weight_names(path):
+    factored, dims = _factored_bn(model), _weight_dims(path)
+    # A factored conv's second module is its 1x1 conv (4-D weights), a full-rank one's its batch norm.
+    if factored and not any(dims.get(f"{c[:-2]}.1.weight") == 4 for c in factored):
+        # The file's decoder convs are at full rank: start from its network (batch norms folded and
+        # frozen, as below) and factor them (models.factor_decoder) on what they compute on `inputs`.
+        if inputs is None:
+            raise ValueError(f"model.init = {str(path)!r}: factoring the decoder (decoder_rank) needs input images")
+        full = TPLSD(dataclasses.replace(cast(TPLSD, model).cfg, decoder_rank=[]))
+        frozen = init_weights(full, path, inputs)
+        if path.suffix.lower() != ".onnx":
+            frozen = list(dict.fromkeys(fold_batchnorms(full) + frozen))
+        before, after = factor_decoder(full, cast(TPLSD, model), inputs(FACTOR_IMAGES), FACTOR_STEPS)
+        print(f"factored the decoder ({cast(TPLSD, model).cfg.decoder_rank}): mean squared error of its output "
+              f"{before:.4f}, {after:.4f} after {FACTOR_STEPS} fitting steps", file=sys.stderr)
+        return [factored.get(n, n) for n in frozen]
+    if isinstance(model, TPLSD) and model.cfg.deform_in and "disp_head.0.0.reduce.weight" not in dims:
         # The file's deformable convs read their whole input: start from its network, its batch norms
         # folded and frozen as an exported file has them (so that a checkpoint and its export start
         # the same), and factor each deformable layer through a projection (models.reduce_deformables),
@@ -214,6 +232,19 @@ def init_weights(model: torch.nn.Module, path: os.PathLike,
     return list(ckpt.get("frozen_bn", []))
 
 
+# Factoring the decoder (ModelConfig.decoder_rank): the images its components and fit are measured on, and the
+# fitting steps (models.factor_decoder).
+FACTOR_IMAGES, FACTOR_STEPS = 256, 2000
+
+
+def _factored_bn(model: torch.nn.Module) -> Dict[str, str]:
+    """For a network with ``decoder_rank``: each factored conv's batch norm, as a full-rank network
+    names it, to its name here (index 2, after the 1x1 conv)."""
+    if not isinstance(model, TPLSD) or not any(model.cfg.decoder_rank):
+        return {}
+    return {f"decoder.{c}.1": f"decoder.{c}.2" for c, r in zip(MlsdDecoder.factored, model.cfg.decoder_rank) if r}
+
+
 def _first_images(data, count: int = 32, batch: int = 8) -> List[torch.Tensor]:
     """The images of the first ``count`` samples of ``data`` (the training set, augmented as in
     epoch 0), in batches: what :func:`init_weights` measures a deformable layer's inputs on when
@@ -222,18 +253,19 @@ def _first_images(data, count: int = 32, batch: int = 8) -> List[torch.Tensor]:
     return [cast(torch.Tensor, collate([data[i] for i in range(k, min(k + batch, n))])["image"]) for k in range(0, n, batch)]
 
 
-def _weight_names(path: Path) -> List[str]:
+def _weight_dims(path: Path) -> Dict[str, int]:
     """The names of the weights in checkpoint or ONNX file ``path``, as the model's state dict
-    names them (an exported file's ``model.`` prefix dropped); empty when it cannot be read (the
-    loader then names the file and the error)."""
+    names them (an exported file's ``model.`` prefix dropped), each with its number of
+    dimensions; empty when it cannot be read (the loader then names the file and the error)."""
     try:
         if path.suffix.lower() == ".onnx":
             import onnx
 
-            return [t.name[len("model."):] for t in onnx.load(str(path)).graph.initializer if t.name.startswith("model.")]
-        return list(read_checkpoint(path)["model"])
+            return {t.name[len("model."):]: len(t.dims) for t in onnx.load(str(path)).graph.initializer
+                    if t.name.startswith("model.")}
+        return {k: v.dim() for k, v in read_checkpoint(path)["model"].items()}
     except Exception:
-        return []
+        return {}
 
 
 def _augment(cfg, overrides=None) -> Augment:
@@ -444,7 +476,7 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
         torch.set_rng_state(ckpt["torch_rng"])
         frozen = list(ckpt.get("frozen_bn", []))
     elif cfg["model"]["init"]:
-        frozen = init_weights(model, cfg["model"]["init"], lambda: _first_images(train_set))
+        frozen = init_weights(model, cfg["model"]["init"], lambda count=32: _first_images(train_set, count))
     else:
         frozen = []
     if resume is None and cfg["model"]["encoder_init"]:
