@@ -595,7 +595,14 @@ def deformable_moments(model: nn.Module, batches) -> Dict[str, torch.Tensor]:
             counts[name] = counts.get(name, 0) + x.shape[1]
         return record
 
-    handles = [m.register_forward_pre_hook(hook(n)) for n, m in model.named_modules() if isinstance(m, Deformable)]
+    _run_hooked(model, batches, [m.register_forward_pre_hook(hook(n)) for n, m in model.named_modules()
+                                 if isinstance(m, Deformable)])
+    return {n: (sums[n] / counts[n]).float() for n in sums}
+
+
+def _run_hooked(model: nn.Module, batches, handles) -> None:
+    """Run ``model`` in eval mode on each of ``batches`` for what its hooks ``handles`` record;
+    then restore its mode and remove the hooks."""
     was = model.training
     try:
         model.eval()
@@ -605,7 +612,6 @@ def deformable_moments(model: nn.Module, batches) -> Dict[str, torch.Tensor]:
         model.train(was)
         for h in handles:
             h.remove()
-    return {n: (sums[n] / counts[n]).float() for n in sums}
 
 
 @torch.no_grad()
@@ -656,10 +662,10 @@ def factor_decoder(full: "TPLSD", reduced: "TPLSD", batches, steps: int = 0) -> 
     3x3 conv to r channels and a 1x1 conv back, the best rank-r fit of what it computes on the
     input ``batches`` (the principal components of its outputs over pixels: y ~ mean + U U^T
     (y - mean), U the top r). At r = the width the result is exact. Then ``steps`` Adam steps
-    (lr 1e-3, one batch each, in turn) fit the factored convs to the full decoder's output on the
-    same batches, through the ReLUs and residuals that the components do not see. Returns the
-    decoder output's mean squared error before and after the steps. ``ValueError`` if the two
-    networks differ in anything else."""
+    (lr 1e-3, a tenth of it for the last quarter; one batch each, in turn) fit the factored
+    convs to the full decoder's output on the same batches, through the ReLUs and residuals that
+    the components do not see. Returns the decoder output's mean squared error before and after
+    the steps. ``ValueError`` if the two networks differ in anything else."""
     if {**asdict(full.cfg), "decoder_rank": []} != {**asdict(reduced.cfg), "decoder_rank": []} \
             or any(full.cfg.decoder_rank) or not any(reduced.cfg.decoder_rank):
         raise ValueError(f"factor_decoder: needs a network without decoder_rank and the same with it, got "
@@ -695,16 +701,7 @@ def factor_decoder(full: "TPLSD", reduced: "TPLSD", batches, steps: int = 0) -> 
         pairs.append((list(args[0]), out))
 
     handles = [src_mods[c + ".0"].register_forward_hook(hook(c)) for c in ranks]
-    handles.append(src_mods["decoder"].register_forward_hook(keep))
-    was = full.training
-    try:
-        full.eval()
-        for x in batches:
-            full(x)
-    finally:
-        full.train(was)
-        for h in handles:
-            h.remove()
+    _run_hooked(full, batches, handles + [src_mods["decoder"].register_forward_hook(keep)])
     for c, r in ranks.items():
         src = cast(nn.Conv2d, src_mods[c + ".0"])
         narrow, widen = cast(nn.Conv2d, dst_mods[c + ".0"]), cast(nn.Conv2d, dst_mods[c + ".1"])

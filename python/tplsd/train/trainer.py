@@ -193,9 +193,11 @@ def init_weights(model: torch.nn.Module, path: os.PathLike,
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"model.init = {str(path)!r}: no such checkpoint or ONNX file")
-    factored, dims = _factored_bn(model), _weight_dims(path)
+    convs = _factored_convs(model)
+    # The file's weights are read only where they decide how to start (a factoring below).
+    dims = _weight_dims(path) if convs or (isinstance(model, TPLSD) and model.cfg.deform_in) else {}
     # A factored conv's second module is its 1x1 conv (4-D weights), a full-rank one's its batch norm.
-    if factored and not any(dims.get(f"{c[:-2]}.1.weight") == 4 for c in factored):
+    if convs and not any(dims.get(f"{c}.1.weight") == 4 for c in convs):
         # The file's decoder convs are at full rank: start from its network (batch norms folded and
         # frozen, as below) and factor them (models.factor_decoder) on what they compute on `inputs`.
         if inputs is None:
@@ -207,7 +209,8 @@ def init_weights(model: torch.nn.Module, path: os.PathLike,
         before, after = factor_decoder(full, cast(TPLSD, model), inputs(FACTOR_IMAGES), FACTOR_STEPS)
         print(f"factored the decoder ({cast(TPLSD, model).cfg.decoder_rank}): mean squared error of its output "
               f"{before:.4f}, {after:.4f} after {FACTOR_STEPS} fitting steps", file=sys.stderr)
-        return [factored.get(n, n) for n in frozen]
+        moved = {f"{c}.1": f"{c}.2" for c in convs}  # a factored conv's batch norm comes after its 1x1 conv
+        return [moved.get(n, n) for n in frozen]
     if isinstance(model, TPLSD) and model.cfg.deform_in and "disp_head.0.0.reduce.weight" not in dims:
         # The file's deformable convs read their whole input: start from its network, its batch norms
         # folded and frozen as an exported file has them (so that a checkpoint and its export start
@@ -237,12 +240,11 @@ def init_weights(model: torch.nn.Module, path: os.PathLike,
 FACTOR_IMAGES, FACTOR_STEPS = 256, 2000
 
 
-def _factored_bn(model: torch.nn.Module) -> Dict[str, str]:
-    """For a network with ``decoder_rank``: each factored conv's batch norm, as a full-rank network
-    names it, to its name here (index 2, after the 1x1 conv)."""
+def _factored_convs(model: torch.nn.Module) -> List[str]:
+    """The names of the decoder convs that ``decoder_rank`` factors in ``model`` (none for others)."""
     if not isinstance(model, TPLSD) or not any(model.cfg.decoder_rank):
-        return {}
-    return {f"decoder.{c}.1": f"decoder.{c}.2" for c, r in zip(MlsdDecoder.factored, model.cfg.decoder_rank) if r}
+        return []
+    return [f"decoder.{c}" for c, r in zip(MlsdDecoder.factored, model.cfg.decoder_rank) if r]
 
 
 def _first_images(data, count: int = 32, batch: int = 8) -> List[torch.Tensor]:
