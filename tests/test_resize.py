@@ -71,3 +71,39 @@ def test_sixteen_bit_and_float_images_resize_with_the_same_weights(tmp_path):
     for img in (img8.astype(np.uint16) * 257, img8.astype(np.float32) / 255):
         got = _core.preprocess(img, spec, (64, 40))[0]
         assert np.abs(got - want).max() <= 1.0
+
+
+@pytest.mark.parametrize("layout", ["nchw", "nhwc"])
+@pytest.mark.parametrize("color", ["rgb", "bgr", "rgb_ones"])
+@pytest.mark.parametrize("normalize", ["none", "unit", {"mean_std": {"mean": [0.4, 0.5, 0.6], "std": [0.2, 0.3, 0.25]}}])
+def test_the_tensor_lays_out_and_normalises_the_resized_pixels(tmp_path, layout, color, normalize):
+    """Every layout, colour order and normalisation gives, value for value, what numpy computes
+    in f32 from the resized RGB pixels (the spec with none of them)."""
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (45, 61, 3), dtype=np.uint8)
+    rgb = _core.preprocess(img, spec_file(tmp_path, "area"), (20, 30))[0]  # (h, w, 3), 0..255
+    spec = json.loads(_core.spec_json("mlsd"))
+    spec.update(layout=layout, color=color, normalize=normalize, resize="area")
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps(spec))
+    want = rgb[..., ::-1] if color == "bgr" else rgb
+    if normalize == "unit":
+        want = want / np.float32(255)
+    elif isinstance(normalize, dict):
+        mean, std = (np.float32(normalize["mean_std"][k]) for k in ("mean", "std"))
+        want = (want / np.float32(255) - mean) / std
+    if color == "rgb_ones":
+        want = np.concatenate([want, np.ones((20, 30, 1), np.float32)], axis=2)
+    want = want.astype(np.float32)
+    got = _core.preprocess(img, str(path), (20, 30))[0]
+    np.testing.assert_array_equal(got, want if layout == "nhwc" else want.transpose(2, 0, 1))
+
+
+def test_strided_and_fortran_order_arrays_read_as_their_contiguous_copies(tmp_path):
+    spec = spec_file(tmp_path, "area")
+    rng = np.random.default_rng(4)
+    for img in (rng.integers(0, 256, (50, 70, 3), dtype=np.uint8), rng.random((50, 70, 3), dtype=np.float32),
+                rng.integers(0, 65536, (50, 70), dtype=np.uint16)):
+        for view in (img[::2, ::-1], np.asfortranarray(img), img[5:40, 3:60]):
+            np.testing.assert_array_equal(_core.preprocess(view, spec, (20, 30)),
+                                          _core.preprocess(np.ascontiguousarray(view), spec, (20, 30)))

@@ -54,7 +54,7 @@ pub(crate) fn array_to_image(obj: &Bound<'_, PyAny>) -> PyResult<DynamicImage> {
                 let ro = a.readonly();
                 let v = ro.as_array();
                 let (w, h, c) = dims(v.shape())?;
-                let data: Vec<$t> = v.iter().copied().collect();
+                let data: Vec<$t> = v.as_slice().map_or_else(|| v.iter().copied().collect(), <[$t]>::to_vec);
                 let bad = || ShapeError::new_err("image buffer size");
                 return Ok(match c {
                     1 => DynamicImage::$luma(image::ImageBuffer::from_raw(w, h, data).ok_or_else(bad)?),
@@ -71,18 +71,19 @@ pub(crate) fn array_to_image(obj: &Bound<'_, PyAny>) -> PyResult<DynamicImage> {
         let ro = a.readonly();
         let v = ro.as_array();
         let (w, h, c) = dims(v.shape())?;
+        let flat: Vec<f32> = v.as_slice().map_or_else(|| v.iter().copied().collect(), <[f32]>::to_vec);
         // Float images hold 0..1; a NaN or a value outside is refused, not read as some other picture.
-        if let Some(((y, x), bad)) = v.indexed_iter().find(|(_, p)| !p.is_finite()).map(|(i, p)| ((i[0], i[1]), *p)) {
+        if let Some((i, bad)) = flat.iter().enumerate().find(|(_, p)| !p.is_finite()) {
+            let (y, x) = (i / c / w as usize, i / c % w as usize);
             return Err(NonFiniteError::new_err(format!("image array holds {bad} at row {y}, column {x}")));
         }
-        let (lo, hi) = v.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &p| (a.min(p), b.max(p)));
+        let (lo, hi) = flat.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &p| (a.min(p), b.max(p)));
         if lo < 0.0 || hi > 1.0 {
             return Err(InvalidValueError::new_err(format!(
                 "float image values must lie in 0..1, this one spans {lo}..{hi} (divide a 0..255 image by 255)"
             )));
         }
         // image has only RGB(A) float formats, so gray (+alpha) is widened.
-        let flat: Vec<f32> = v.iter().copied().collect();
         let data: Vec<f32> = match c {
             1 => flat.iter().flat_map(|&g| [g, g, g]).collect(),
             2 => flat.chunks_exact(2).flat_map(|p| [p[0], p[0], p[0], p[1]]).collect(),

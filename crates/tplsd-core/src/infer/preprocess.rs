@@ -1,7 +1,7 @@
 //! Image to input tensor: resampling, colour order and normalisation, all in Rust.
 
 use image::DynamicImage;
-use ndarray::{Array4, ArrayView3};
+use ndarray::Array4;
 
 use super::spec::{Color, Layout, ModelSpec, Normalize, Resize};
 
@@ -138,6 +138,14 @@ pub fn resize_u8(src: &[u8], [w, h, ch]: [usize; 3], [dw, dh]: [usize; 2], metho
     out
 }
 
+/// `v.round_ties_even()` for `|v| < 2^22` without a call into libm (which it is without SSE4.1):
+/// adding and taking away 1.5 * 2^23 leaves the integer that f32's rounding (to nearest, ties
+/// to even) picks.
+fn round_even(v: f32) -> f32 {
+    const SHIFT: f32 = 12_582_912.0;
+    (v + SHIFT) - SHIFT
+}
+
 /// OpenCV's INTER_AREA shrink of an 8-bit image (`resizeAreaFast_` for integer scales,
 /// `resizeArea_` otherwise, with its f32 sums and round-half-to-even).
 fn area_u8(src: &[u8], [w, h, ch]: [usize; 3], [dw, dh]: [usize; 2]) -> Vec<u8> {
@@ -159,7 +167,7 @@ fn area_u8(src: &[u8], [w, h, ch]: [usize; 3], [dw, dh]: [usize; 2]) -> Vec<u8> 
                     out[(y * dw + x) * ch + c] = if kx == 2 && ky == 2 {
                         ((sum + 2) >> 2) as u8 // the SIMD kernel of the 2 x 2 case
                     } else {
-                        (sum as f32 * inv).round_ties_even().clamp(0.0, 255.0) as u8
+                        round_even((sum as f32 * inv).clamp(0.0, 255.0)) as u8
                     };
                 }
             }
@@ -167,26 +175,42 @@ fn area_u8(src: &[u8], [w, h, ch]: [usize; 3], [dw, dh]: [usize; 2]) -> Vec<u8> 
         return out;
     }
     let (tx, ty) = (cv_area(w, dw), cv_area(h, dh));
-    let mut buf = vec![0f32; dw * ch];
+    // OpenCV sums each source row horizontally once per vertical tap; a row shared by two output
+    // rows gives the same f32 sums both times, so each is summed once here and kept while the
+    // vertical taps still reach it (same values, same order of additions: bit-exact).
+    let keep = ty.weights.iter().map(Vec::len).max().unwrap_or(1);
+    let mut cache: Vec<(usize, Vec<f32>)> = (0..keep).map(|_| (usize::MAX, vec![0f32; dw * ch])).collect();
     let mut sum = vec![0f32; dw * ch];
     for y in 0..dh {
         sum.fill(0.0);
         for (j, &beta) in ty.weights[y].iter().enumerate() {
-            let s = &src[(ty.start[y] + j) * w * ch..][..w * ch];
-            buf.fill(0.0);
-            for x in 0..dw {
-                for (i, &alpha) in tx.weights[x].iter().enumerate() {
-                    for c in 0..ch {
-                        buf[x * ch + c] += s[(tx.start[x] + i) * ch + c] as f32 * alpha;
+            let sy = ty.start[y] + j;
+            let slot = match cache.iter().position(|(row, _)| *row == sy) {
+                Some(i) => i,
+                None => {
+                    // Rows are needed in increasing order: the lowest cached one (or an unused
+                    // slot, row usize::MAX) is done with.
+                    let i = (0..keep).min_by_key(|&i| cache[i].0.wrapping_add(1)).expect("keep >= 1");
+                    let (row, buf) = &mut cache[i];
+                    *row = sy;
+                    buf.fill(0.0);
+                    let s = &src[sy * w * ch..][..w * ch];
+                    for (b, (&start, weights)) in buf.chunks_exact_mut(ch).zip(tx.start.iter().zip(&tx.weights)) {
+                        for (i, &alpha) in weights.iter().enumerate() {
+                            for (o, &v) in b.iter_mut().zip(&s[(start + i) * ch..][..ch]) {
+                                *o += v as f32 * alpha;
+                            }
+                        }
                     }
+                    i
                 }
-            }
-            for (o, b) in sum.iter_mut().zip(&buf) {
+            };
+            for (o, b) in sum.iter_mut().zip(&cache[slot].1) {
                 *o += beta * b;
             }
         }
         for (o, v) in out[y * dw * ch..][..dw * ch].iter_mut().zip(&sum) {
-            *o = v.round_ties_even().clamp(0.0, 255.0) as u8;
+            *o = round_even(v.clamp(0.0, 255.0)) as u8;
         }
     }
     out
@@ -233,18 +257,30 @@ fn resample<T: Copy>(
     out
 }
 
-/// The first three channels of an interleaved 8-bit image (or its one grey channel), resized
-/// with [`resize_u8`], as RGB f32.
-fn resize_u8_rgb(src: &[u8], [w, h, ch]: [usize; 3], [dw, dh]: [usize; 2], method: Resize) -> Vec<f32> {
+/// The first three channels of an interleaved 8-bit image (or its one grey channel, repeated),
+/// resized with [`resize_u8`], as RGB.
+fn resize_u8_rgb(src: &[u8], [w, h, ch]: [usize; 3], [dw, dh]: [usize; 2], method: Resize) -> Vec<u8> {
     let keep = if ch >= 3 { 3 } else { 1 };
-    let packed: Vec<u8> =
-        if ch == keep { src.to_vec() } else { src.chunks_exact(ch).flat_map(|p| p[..keep].to_vec()).collect() };
-    let out = resize_u8(&packed, [w, h, keep], [dw, dh], method);
-    if keep == 3 {
-        out.into_iter().map(f32::from).collect()
+    let packed: std::borrow::Cow<[u8]> = if ch == keep {
+        src.into()
     } else {
-        out.into_iter().flat_map(|v| [f32::from(v); 3]).collect()
-    }
+        src.chunks_exact(ch).flat_map(|p| p[..keep].iter().copied()).collect::<Vec<u8>>().into()
+    };
+    let out = resize_u8(&packed, [w, h, keep], [dw, dh], method);
+    if keep == 3 { out } else { out.into_iter().flat_map(|v| [v; 3]).collect() }
+}
+
+/// An 8-bit image resized as [`resize_rgb`] does, kept in 8 bits; `None` for other depths.
+fn resize_rgb8(img: &DynamicImage, dw: usize, dh: usize, method: Resize) -> Option<Vec<u8>> {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let (raw, ch) = match img {
+        DynamicImage::ImageRgb8(b) => (b.as_raw(), 3),
+        DynamicImage::ImageRgba8(b) => (b.as_raw(), 4),
+        DynamicImage::ImageLuma8(b) => (b.as_raw(), 1),
+        DynamicImage::ImageLumaA8(b) => (b.as_raw(), 2),
+        _ => return None,
+    };
+    Some(resize_u8_rgb(raw, [w, h, ch], [dw, dh], method))
 }
 
 /// The image resized to `dw x dh`, RGB, HWC, f32 in 0..255. Any bit depth and channel count.
@@ -252,12 +288,11 @@ fn resize_u8_rgb(src: &[u8], [w, h, ch]: [usize; 3], [dw, dh]: [usize; 2], metho
 /// with the same sampling positions and weights in f32, without OpenCV's rounding (16-bit values
 /// divided by 257, floats times 255).
 pub fn resize_rgb(img: &DynamicImage, dw: usize, dh: usize, method: Resize) -> Vec<f32> {
+    if let Some(rgb) = resize_rgb8(img, dw, dh, method) {
+        return rgb.into_iter().map(f32::from).collect();
+    }
     let (w, h) = (img.width() as usize, img.height() as usize);
     match img {
-        DynamicImage::ImageRgb8(b) => resize_u8_rgb(b.as_raw(), [w, h, 3], [dw, dh], method),
-        DynamicImage::ImageRgba8(b) => resize_u8_rgb(b.as_raw(), [w, h, 4], [dw, dh], method),
-        DynamicImage::ImageLuma8(b) => resize_u8_rgb(b.as_raw(), [w, h, 1], [dw, dh], method),
-        DynamicImage::ImageLumaA8(b) => resize_u8_rgb(b.as_raw(), [w, h, 2], [dw, dh], method),
         DynamicImage::ImageRgb16(b) => resample(b.as_raw(), [w, h, 3], [dw, dh], method, |v| v as f32 / 257.0),
         DynamicImage::ImageRgba16(b) => resample(b.as_raw(), [w, h, 4], [dw, dh], method, |v| v as f32 / 257.0),
         DynamicImage::ImageLuma16(b) => resample(b.as_raw(), [w, h, 1], [dw, dh], method, |v| v as f32 / 257.0),
@@ -326,28 +361,65 @@ pub fn tplsd_lighting(rgb: &mut [f32], w: usize, h: usize) {
 
 /// The input tensor `[1, C, H, W]` or `[1, H, W, C]` for `img` under `spec`, at `[h, w]`.
 pub fn to_tensor(img: &DynamicImage, spec: &ModelSpec, [h, w]: [usize; 2]) -> Array4<f32> {
+    // 8-bit images stay in 8 bits until their values are normalised (one buffer fewer).
+    if spec.normalize != Normalize::TplsdLighting
+        && let Some(rgb) = resize_rgb8(img, w, h, spec.resize)
+    {
+        return normalized(&rgb, spec, [h, w]);
+    }
     let mut rgb = resize_rgb(img, w, h, spec.resize);
     if spec.normalize == Normalize::TplsdLighting {
         tplsd_lighting(&mut rgb, w, h);
     }
-    let src = ArrayView3::from_shape((h, w, 3), &rgb).expect("buffer has h*w*3 values");
+    normalized(&rgb, spec, [h, w])
+}
+
+/// An RGB HWC buffer (0..255) as the spec's input tensor: colour order, normalisation, layout.
+fn normalized<T: Copy + Into<f32>>(rgb: &[T], spec: &ModelSpec, [h, w]: [usize; 2]) -> Array4<f32> {
     let c = spec.channels();
     let order: [usize; 3] = if spec.color == Color::Bgr { [2, 1, 0] } else { [0, 1, 2] };
-    let value = |y: usize, x: usize, ch: usize| -> f32 {
-        if ch == 3 {
-            return 1.0; // the ones channel of RgbOnes
+    let px = |v: T| -> f32 { v.into() };
+    // The normalisation is matched once, so that each layout loop is compiled for it.
+    match spec.normalize {
+        Normalize::None => lay_out(rgb, spec.layout, c, [h, w], order, |v, _| px(v)),
+        Normalize::Unit | Normalize::TplsdLighting => lay_out(rgb, spec.layout, c, [h, w], order, |v, _| px(v) / 255.0),
+        Normalize::MeanStd { mean, std } => {
+            lay_out(rgb, spec.layout, c, [h, w], order, |v, ch| (px(v) / 255.0 - mean[ch]) / std[ch])
         }
-        let v = src[[y, x, order[ch]]];
-        match spec.normalize {
-            Normalize::None => v,
-            Normalize::Unit | Normalize::TplsdLighting => v / 255.0,
-            Normalize::MeanStd { mean, std } => (v / 255.0 - mean[ch]) / std[ch],
+    }
+}
+
+/// An RGB HWC buffer as the model's `c`-channel tensor, each value `norm(value, channel)`, channel
+/// 3 (RgbOnes) all ones.
+fn lay_out<T: Copy>(
+    rgb: &[T],
+    layout: Layout,
+    c: usize,
+    [h, w]: [usize; 2],
+    order: [usize; 3],
+    norm: impl Fn(T, usize) -> f32,
+) -> Array4<f32> {
+    let mut out = Vec::with_capacity(c * h * w);
+    let shape = match layout {
+        Layout::Nchw => {
+            // One channel plane after another, each read straight through the interleaved buffer.
+            for ch in 0..c {
+                if ch == 3 {
+                    out.resize(out.len() + h * w, 1.0);
+                } else {
+                    out.extend(rgb.chunks_exact(3).map(|p| norm(p[order[ch]], ch)));
+                }
+            }
+            (1, c, h, w)
+        }
+        Layout::Nhwc => {
+            for p in rgb.chunks_exact(3) {
+                out.extend((0..c).map(|ch| if ch == 3 { 1.0 } else { norm(p[order[ch]], ch) }));
+            }
+            (1, h, w, c)
         }
     };
-    match spec.layout {
-        Layout::Nchw => Array4::from_shape_fn((1, c, h, w), |(_, ch, y, x)| value(y, x, ch)),
-        Layout::Nhwc => Array4::from_shape_fn((1, h, w, c), |(_, y, x, ch)| value(y, x, ch)),
-    }
+    Array4::from_shape_vec(shape, out).expect("c * h * w values")
 }
 
 #[cfg(test)]
