@@ -3,10 +3,14 @@
 
     python benches/bench_speed.py [--shared ../shared] [--model MODEL.onnx] [--rounds 5] [--threads 0]
 
-Images: the 49 Wireframe images (decoded beforehand, so file decoding is not timed). The two
-models run interleaved, image by image, so that both see the same machine state; each time is
-the median over ``--rounds`` passes. Prints milliseconds per image, images per second and the
-ratio (issue target: at most 1.5 x M-LSD tiny 320).
+Images: the 49 Wireframe images (decoded beforehand, so file decoding is not timed). Each round
+runs one model over all of them, then the other (the order alternates by round), so that both see
+the same machine over the run. They are not interleaved image by image: ONNX Runtime's threads
+spin for a while after each run, and a session run straight after another one's competes with
+those threads (measured here: both models about 2.2 times slower, and the ratio understated, 1.27
+against 1.42 for the two models run alone). Each time is the median over ``--rounds`` passes.
+Prints milliseconds per image, images per second and the ratio (issue target: at most 1.5 x
+M-LSD tiny 320).
 """
 
 from __future__ import annotations
@@ -40,9 +44,10 @@ def main():
     for img in images[:3]:  # warm-up
         ours(img), peer(img)
     times = {"ours": [], "peer": []}
-    for _ in range(args.rounds):
-        for img in images:
-            for key, det in (("ours", ours), ("peer", peer)):
+    for r in range(args.rounds):
+        order = (("ours", ours), ("peer", peer))
+        for key, det in order[:: 1 if r % 2 == 0 else -1]:
+            for img in images:
                 t = time.perf_counter()
                 det(img)
                 times[key].append(time.perf_counter() - t)
