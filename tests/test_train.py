@@ -275,6 +275,34 @@ def test_mlsd_tiny_teaches_at_a_scale_in_the_students_map_pixels(mlsd_dir, mlsd5
     assert at2 > 50 and at2 > at1 + 10, (at2, at1)  # measured 58.6 and 45.9
 
 
+def test_an_onnx_teacher_gives_its_dense_maps_in_the_students_map_pixels(mlsd_dir, mlsd512):
+    """OnnxTeacher runs a tri-point ONNX file through tplsd.Detector (its own input size) and returns
+    maps as MlsdTiny.maps does: 128 x 128 for a 256 x 256 batch, displacements in those map pixels,
+    endpoints in canonical order. With root_output it reads the dense root map before M-LSD's NMS;
+    the room's segments decoded from it are close to the released M-LSD tiny 512's (sAP10 above
+    50). Its scale is fixed by the file, and a tensor not in the graph is refused."""
+    from tplsd.train.models import MlsdTiny, OnnxTeacher
+
+    img, x = _room(256)
+    teacher = OnnxTeacher(mlsd_dir / "mlsd_tiny_512_maps.onnx", "mlsd", threads=2, root_output="Transpose__305:0")
+    maps = teacher.maps(torch.cat([x, x.flip(-1)]))
+    assert maps["root"].shape == (2, 1, 128, 128) and maps["disp"].shape == (2, 4, 128, 128)
+    d = maps["disp"]
+    assert bool(((d[:, 0] < d[:, 2]) | ((d[:, 0] == d[:, 2]) & (d[:, 1] <= d[:, 3]))).all())
+    root = maps["root"][0, 0].numpy()
+    assert (root > 0).mean() > 0.99  # dense, not NMS'd
+    assert _against_mlsd512(img, root, d[0].numpy(), mlsd512) > 50
+    nms = OnnxTeacher(mlsd_dir / "mlsd_tiny_512_maps.onnx", "mlsd", threads=2).maps(x)["root"]
+    assert float((nms > 0).float().mean()) < 0.2  # the file's own `scores`: zero off the peaks (then resampled)
+    with torch.no_grad():
+        torch_maps = MlsdTiny.load(mlsd_dir / "mlsd_tiny_512_fp32.pth").maps(x, 2.0)  # the same model, resized in torch
+    assert np.corrcoef(root.ravel(), torch_maps["root"][0, 0].numpy().ravel())[0, 1] > 0.6  # measured 0.79
+    with pytest.raises(ValueError, match="distill.scale = 1.6"):
+        teacher.maps(x, 1.6)
+    with pytest.raises(ValueError, match="no tensor 'nope'"):
+        OnnxTeacher(mlsd_dir / "mlsd_tiny_512_maps.onnx", "mlsd", root_output="nope")
+
+
 def test_distill_loss_compares_displacements_only_where_the_teacher_sees_a_root():
     from tplsd.train.losses import distill_loss, weighted_bce
 

@@ -226,6 +226,24 @@ def test_training_resumes_exactly(tmp_path):
     assert load_config(str(tmp_path / "a" / "config.toml"))["optim"]["epochs"] == 2
 
 
+def test_an_onnx_teacher_teaches_in_training(tmp_path, mlsd_dir):
+    """[distill] with an ONNX teacher (M-LSD tiny 512's _maps file, its dense root map by
+    root_output): both distillation terms are in the logged loss; a teacher scale other than 1 is
+    refused before training, as is a file without a root and displacement output."""
+    teacher = [f"distill.teacher='{mlsd_dir / 'mlsd_tiny_512_maps.onnx'}'", "distill.root_output='Transpose__305:0'"]
+    net = ["model.name='mobile-mlsd'", "model.input_size=64"]
+    cfg = load_config("tiny", SMALL + [*net, "optim.epochs=1", *teacher])
+    train(cfg, tmp_path / "a", progress=False)
+    steps = [json.loads(l) for l in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    steps = [e for e in steps if e["kind"] == "train"]
+    assert len(steps) == 2 and all(e["distill_root"] > 0 and e["distill_disp"] >= 0 for e in steps)
+    assert all(e["total"] == pytest.approx(50 * e["root"] + e["disp"] + 20 * e["line"] + e["distill"], rel=1e-4)
+               for e in steps)
+    with pytest.raises(ValueError, match="an ONNX teacher reads each image at its file's input size"):
+        train(load_config("tiny", SMALL + [*net, "optim.epochs=1", "distill.scale=1.6", *teacher]), tmp_path / "b",
+              progress=False)
+
+
 def test_mid_epoch_checkpoint_resumes_at_its_batch(tmp_path):
     """run.max_steps stops mid-epoch with a checkpoint; the resumed run does the remaining batches
     and ends with the same weights as an uninterrupted run."""

@@ -380,10 +380,72 @@ class MlsdTiny(nn.Module):
         else:
             out = self(x)
             root, disp = out["root"], out["disp"]
-        start, end = disp[:, :2], disp[:, 2:]
-        swap = (end[:, :1] < start[:, :1]) | ((end[:, :1] == start[:, :1]) & (end[:, 1:] < start[:, 1:]))
-        disp = torch.where(swap, torch.cat([end, start], 1), disp)
-        return {"root": root, "disp": disp}
+        return {"root": root, "disp": _canonical(disp)}
+
+
+def _canonical(disp: torch.Tensor) -> torch.Tensor:
+    """Displacement maps ``(B, 4, H, W)`` with each pixel's endpoints in :func:`tplsd.encode`'s
+    order (start left-most; if level, the upper one)."""
+    start, end = disp[:, :2], disp[:, 2:]
+    swap = (end[:, :1] < start[:, :1]) | ((end[:, :1] == start[:, :1]) & (end[:, 1:] < start[:, 1:]))
+    return torch.where(swap, torch.cat([end, start], 1), disp)
+
+
+class OnnxTeacher:
+    """A tri-point ONNX model as a ``[distill]`` teacher, e.g. M-LSD large
+    (``mlsd_large_512_maps.onnx``, spec ``mlsd``), the teacher of the labels. Each image of a batch,
+    back in 8 bits, goes through :class:`tplsd.Detector`'s preprocessing and model, so the model
+    reads it at its own input size as it does at inference. Its root and displacement maps come
+    back as :meth:`MlsdTiny.maps` gives them: at the student's map size (half the batch's), the
+    displacements in the student's map pixels and in canonical endpoint order. Takes what a
+    ``mobile`` network takes (RGB, ``x / 127.5 - 1``).
+
+    ``root_output`` names a tensor of the graph to read as the root map instead of the spec's
+    output, added to the graph's outputs: M-LSD's ``_maps`` files apply NMS to their ``scores``
+    (zero off the peaks); their dense map, after its sigmoid, is ``Transpose__432:0`` in M-LSD
+    large's and ``Transpose__305:0`` in M-LSD tiny's."""
+
+    def __init__(self, path, spec: str = "mlsd", threads: int = 0, root_output: str = ""):
+        from ..detector import Detector
+
+        model = path
+        if root_output:
+            import onnx
+
+            graph = onnx.load(str(path))
+            if not any(root_output in n.output for n in graph.graph.node):
+                raise ValueError(f"{path}: no tensor {root_output!r} in the graph (distill.root_output)")
+            graph.graph.output.append(onnx.helper.make_empty_tensor_value_info(root_output))
+            model = graph.SerializeToString()
+        self.det = Detector(model, spec, threads=threads)
+        self.root_name = root_output or self.det.spec["root_output"]
+        self.disp_name = self.det.spec["disp_output"]
+        self.logits = bool(self.det.spec["decode"]["logits"])
+
+    def maps(self, x: torch.Tensor, scale: float = 1.0) -> Dict[str, torch.Tensor]:
+        if scale != 1.0:
+            raise ValueError(f"distill.scale = {scale}: an ONNX teacher reads each image at its file's input size "
+                             f"({self.det.input_size}); scale is for a .pth teacher, leave it at 1")
+        h, w = x.shape[-2:]
+        images = ((x.detach().float().cpu() + 1.0) * 127.5).round().clamp(0, 255).to(torch.uint8)
+        roots, disps = [], []
+        for im in images.permute(0, 2, 3, 1).numpy():
+            o = self.det.run(im)
+            r, d = o[self.root_name].squeeze(), o[self.disp_name].squeeze()
+            if r.ndim != 2 or d.ndim != 3 or 4 not in (d.shape[0], d.shape[-1]):
+                raise ValueError(f"teacher outputs {self.root_name!r} {o[self.root_name].shape} and {self.disp_name!r} "
+                                 f"{o[self.disp_name].shape}: expected one root map and four displacement maps")
+            roots.append(torch.from_numpy(r))
+            disps.append(torch.from_numpy(d if d.shape[0] == 4 else d.transpose(2, 0, 1).copy()))
+        root, disp = torch.stack(roots)[:, None], torch.stack(disps)
+        if self.logits:
+            root = torch.sigmoid(root)
+        th, tw = root.shape[-2:]
+        size = (h // 2, w // 2)
+        root = F.interpolate(root, size=size, mode="bilinear", align_corners=False)
+        disp = F.interpolate(disp, size=size, mode="bilinear", align_corners=False)
+        disp = disp * torch.tensor([size[1] / tw, size[0] / th] * 2).view(1, 4, 1, 1)
+        return {"root": root.to(x.device), "disp": _canonical(disp).to(x.device)}
 
 
 def _read_state(path) -> Dict[str, torch.Tensor]:

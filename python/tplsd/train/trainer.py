@@ -35,8 +35,8 @@ from ..codec import decode_batch
 from .data import Augment, EpochSampler, LineDataset, MixDataset, SynthDataset, collate
 from .export import fold_batchnorms, freeze_batchnorms, load_onnx_weights
 from .losses import distill_loss, tplsd_loss
-from .models import (TPLSD, MlsdDecoder, MlsdTiny, create_model, deformable_moments, factor_decoder, pretrained_parts,
-                     reduce_deformables)
+from .models import (TPLSD, MlsdDecoder, MlsdTiny, OnnxTeacher, create_model, deformable_moments, factor_decoder,
+                     pretrained_parts, reduce_deformables)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -76,9 +76,12 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
               "batch_size": 8, "grad_clip": 0.0, "encoder_lr_scale": 1.0},
     "loss": {"root": 50.0, "disp": 1.0, "line": 20.0},
     # teacher: M-LSD tiny's .pth, run beside the student on the same augmented batch resized by
-    # scale (models.MlsdTiny.maps); its root and displacement maps are soft targets for the
-    # student's, added to the loss with these weights (losses.distill_loss). Needs a `mobile` network.
-    "distill": {"teacher": "", "scale": 1.0, "root": 50.0, "disp": 1.0, "min_score": 0.1},
+    # scale (models.MlsdTiny.maps), or a tri-point .onnx model with its spec (models.OnnxTeacher,
+    # e.g. M-LSD large; scale 1: it reads at its own input size; root_output: a tensor of its graph
+    # to read as the root map, for files whose root output is NMS'd); its root and displacement maps are
+    # soft targets for the student's, added to the loss with these weights (losses.distill_loss).
+    # Needs a `mobile` network.
+    "distill": {"teacher": "", "spec": "mlsd", "root_output": "", "scale": 1.0, "root": 50.0, "disp": 1.0, "min_score": 0.1},
     # tplsd.encode's settings; along_radius > 0 adds displacement targets near every segment
     "targets": {"sigma": 1.0, "window": 5, "along_radius": 0.0, "along_weight": 1.0},
     "run": {"seed": 0, "workers": 2, "threads": 0, "amp": True, "log_every": 20, "checkpoint_every": 200,
@@ -501,16 +504,21 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
     batches = len(train_set) // world // bs
     if batches == 0:
         raise ValueError(f"{len(train_set)} training images cannot fill one batch of {bs} on each of {world} process(es)")
-    log = _Log(out, main)
-    log.write(step, "start", {"world_size": world, "device": str(device),
-                              "parameters": sum(p.numel() for p in model.parameters())})
     w, dist = cfg["loss"], cfg["distill"]
-    teacher = None
+    teacher: Optional[Union[MlsdTiny, OnnxTeacher]] = None
     if dist["teacher"]:
         if model.cfg.arch != "mobile":
             raise ValueError(f"distill.teacher needs a 'mobile' network (the teacher's input and maps), "
                              f"not {cfg['model']['name']!r}")
-        teacher = MlsdTiny.load(dist["teacher"]).to(device)
+        if str(dist["teacher"]).endswith(".onnx"):
+            teacher = OnnxTeacher(dist["teacher"], str(dist["spec"]), threads=int(cfg["run"]["threads"]),
+                                  root_output=str(dist["root_output"]))
+            teacher.maps(torch.zeros(1, 3, 32, 32), float(dist["scale"]))  # its scale and outputs, checked now
+        else:
+            teacher = MlsdTiny.load(dist["teacher"]).to(device)
+    log = _Log(out, main)
+    log.write(step, "start", {"world_size": world, "device": str(device),
+                              "parameters": sum(p.numel() for p in model.parameters())})
     metrics: Dict[str, Any] = {}
 
     def state(e, b):
