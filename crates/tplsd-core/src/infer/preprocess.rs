@@ -175,38 +175,39 @@ fn area_u8(src: &[u8], [w, h, ch]: [usize; 3], [dw, dh]: [usize; 2]) -> Vec<u8> 
         return out;
     }
     let (tx, ty) = (cv_area(w, dw), cv_area(h, dh));
-    // OpenCV sums each source row horizontally once per vertical tap; a row shared by two output
-    // rows gives the same f32 sums both times, so each is summed once here and kept while the
-    // vertical taps still reach it (same values, same order of additions: bit-exact).
-    let keep = ty.weights.iter().map(Vec::len).max().unwrap_or(1);
-    let mut cache: Vec<(usize, Vec<f32>)> = (0..keep).map(|_| (usize::MAX, vec![0f32; dw * ch])).collect();
+    // OpenCV sums each source row horizontally once per vertical tap. Two output rows share at most
+    // one source row (the last of one, the first of the next), and it gives the same f32 sums both
+    // times, so the last row's sums are kept for the next output row (same values, same order of
+    // additions: bit-exact).
+    let horizontal = |sy: usize, buf: &mut [f32]| {
+        buf.fill(0.0);
+        let s = &src[sy * w * ch..][..w * ch];
+        for (b, (&start, weights)) in buf.chunks_exact_mut(ch).zip(tx.start.iter().zip(&tx.weights)) {
+            for (i, &alpha) in weights.iter().enumerate() {
+                for (o, &v) in b.iter_mut().zip(&s[(start + i) * ch..][..ch]) {
+                    *o += v as f32 * alpha;
+                }
+            }
+        }
+    };
+    let (mut last_row, mut last) = (usize::MAX, vec![0f32; dw * ch]);
+    let mut cur = vec![0f32; dw * ch];
     let mut sum = vec![0f32; dw * ch];
     for y in 0..dh {
         sum.fill(0.0);
+        let taps = ty.weights[y].len();
         for (j, &beta) in ty.weights[y].iter().enumerate() {
             let sy = ty.start[y] + j;
-            let slot = match cache.iter().position(|(row, _)| *row == sy) {
-                Some(i) => i,
-                None => {
-                    // Rows are needed in increasing order: the lowest cached one (or an unused
-                    // slot, row usize::MAX) is done with.
-                    let i = (0..keep).min_by_key(|&i| cache[i].0.wrapping_add(1)).expect("keep >= 1");
-                    let (row, buf) = &mut cache[i];
-                    *row = sy;
-                    buf.fill(0.0);
-                    let s = &src[sy * w * ch..][..w * ch];
-                    for (b, (&start, weights)) in buf.chunks_exact_mut(ch).zip(tx.start.iter().zip(&tx.weights)) {
-                        for (i, &alpha) in weights.iter().enumerate() {
-                            for (o, &v) in b.iter_mut().zip(&s[(start + i) * ch..][..ch]) {
-                                *o += v as f32 * alpha;
-                            }
-                        }
-                    }
-                    i
-                }
-            };
-            for (o, b) in sum.iter_mut().zip(&cache[slot].1) {
+            let reused = sy == last_row;
+            if !reused {
+                horizontal(sy, &mut cur);
+            }
+            for (o, b) in sum.iter_mut().zip(if reused { &last } else { &cur }) {
                 *o += beta * b;
+            }
+            if j + 1 == taps && !reused {
+                std::mem::swap(&mut cur, &mut last);
+                last_row = sy;
             }
         }
         for (o, v) in out[y * dw * ch..][..dw * ch].iter_mut().zip(&sum) {
