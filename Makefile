@@ -18,6 +18,7 @@ install-test:
 	$(PIP) install -q ".[test,train]"
 
 demo: install
+	mkdir -p out  # --json writes into a folder that exists (the CLI checks before any work)
 	tplsd detect examples/room.png --draw out/ --json out/room.json
 
 lint:
