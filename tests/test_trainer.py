@@ -229,7 +229,7 @@ def test_training_resumes_exactly(tmp_path):
 def test_an_onnx_teacher_teaches_in_training(tmp_path, mlsd_dir):
     """[distill] with an ONNX teacher (M-LSD tiny 512's _maps file, its dense root map by
     root_output): both distillation terms are in the logged loss; a teacher scale other than 1 is
-    refused before training, as is a file without a root and displacement output."""
+    refused before training."""
     teacher = [f"distill.teacher='{mlsd_dir / 'mlsd_tiny_512_maps.onnx'}'", "distill.root_output='Transpose__305:0'"]
     net = ["model.name='mobile-mlsd'", "model.input_size=64"]
     cfg = load_config("tiny", SMALL + [*net, "optim.epochs=1", *teacher])
