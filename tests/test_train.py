@@ -280,7 +280,8 @@ def test_an_onnx_teacher_gives_its_dense_maps_in_the_students_map_pixels(mlsd_di
     maps as MlsdTiny.maps does: 128 x 128 for a 256 x 256 batch, displacements in those map pixels,
     endpoints in canonical order. With root_output it reads the dense root map before M-LSD's NMS;
     the room's segments decoded from it are close to the released M-LSD tiny 512's (sAP10 above
-    50). Its scale is fixed by the file, and a tensor not in the graph is refused."""
+    50). Its scale is fixed by the file; a tensor not in the graph, or one that is not a single map, is
+    refused."""
     from tplsd.train.models import MlsdTiny, OnnxTeacher
 
     img, x = _room(256)
@@ -301,6 +302,9 @@ def test_an_onnx_teacher_gives_its_dense_maps_in_the_students_map_pixels(mlsd_di
         teacher.maps(x, 1.6)
     with pytest.raises(ValueError, match="no tensor 'nope'"):
         OnnxTeacher(mlsd_dir / "mlsd_tiny_512_maps.onnx", "mlsd", root_output="nope")
+    features = OnnxTeacher(mlsd_dir / "mlsd_tiny_512_maps.onnx", "mlsd", threads=2, root_output="Resize__203:0")
+    with pytest.raises(ValueError, match="expected one root map and four displacement maps"):
+        features.maps(x)  # the head's whole output (many channels), not one root map
 
 
 def test_distill_loss_compares_displacements_only_where_the_teacher_sees_a_root():
