@@ -47,13 +47,16 @@ test-python:
 # Fuzzing (nightly toolchain, cargo-fuzz): a short smoke of each target over its committed corpus,
 # about 20 s each. `make fuzz FUZZ_SECONDS=600` fuzzes for longer. An input that takes over 10 s
 # is a finding like a crash (libFuzzer's own limit is 20 minutes); its bytes are printed (Base64).
+# New inputs go to fuzz/scratch/ (ignored; libFuzzer writes to the first corpus folder), so a run
+# leaves the committed corpus as it is: add a finding to fuzz/corpus/ deliberately.
 FUZZ_TARGETS := decode image spec metrics
 FUZZ_SECONDS ?= 20
 fuzz-smoke:
 	cargo fuzz --version >/dev/null 2>&1 || cargo install -q cargo-fuzz --version 0.13.2 --locked
 	cargo +nightly fuzz build -O
 	for t in $(FUZZ_TARGETS); do \
-		cargo +nightly fuzz run -O $$t fuzz/corpus/$$t -- -max_total_time=$(FUZZ_SECONDS) -max_len=4096 \
+		mkdir -p fuzz/scratch/$$t; \
+		cargo +nightly fuzz run -O $$t fuzz/scratch/$$t fuzz/corpus/$$t -- -max_total_time=$(FUZZ_SECONDS) -max_len=4096 \
 			-rss_limit_mb=2048 -timeout=10 -print_final_stats=1 2>&1 \
 			| grep -E "stat::number_of_executed_units|ERROR|panicked|Done|Base64|Test unit written" ; \
 		test $${PIPESTATUS[0]} -eq 0 || exit 1; \
@@ -68,9 +71,9 @@ bench:
 	$(PYTHON) benches/bench_decode.py
 	$(PYTHON) benches/bench_metrics.py
 
-# Remake the shipped default model (MODEL_CARD.md) from ../shared: teacher labels, one training
-# stage and the export, all in python/tplsd/train/recipes/default.toml; run it again to resume. About
-# 85 minutes on 2 CPU cores (20 of them labelling). It writes runs/default/model.onnx; copy it to
+# Remake the shipped default model (MODEL_CARD.md) from ../shared: teacher labels, five training
+# stages and the export, all in python/tplsd/train/recipes/default.toml; run it again to resume. About
+# 5 hours on 2 CPU cores (25 minutes of them labelling). It writes runs/default/model.onnx; copy it to
 # python/tplsd/models/default.onnx to ship it. The MALLOC_ settings keep glibc from returning and
 # re-faulting the large buffers of every step.
 MALLOC := MALLOC_TRIM_THRESHOLD_=68719476736 MALLOC_TOP_PAD_=1073741824
