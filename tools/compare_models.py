@@ -8,8 +8,9 @@ Per method and data set: sAP5/10/15, LAP, FH and APH, the average number of segm
 frames per second (median over the images of preprocessing + inference + decoding; image files are
 decoded beforehand). All methods see the same RGB images:
 
-- tplsd default: the packaged model (or ``--model``), at its own input size, decoded with
-  ``--threshold`` (default 0.01) so that the metrics see the whole precision-recall curve;
+- tplsd default: the packaged model (or ``--model``, then named by its file), at its own input
+  size, decoded with ``--threshold`` (default 0.01) so that the metrics see the whole
+  precision-recall curve;
 - OpenCV LSD: ``cv2.createLineSegmentDetector(LSD_REFINE_ADV)`` on the grey image resized to
   320x320 as in the TP-LSD paper, lines scaled back; score = nfa / (nfa + 10), a monotone map of its
   -log10(NFA) into [0, 1) (sAP and LAP only use the order; FH sweeps 99 thresholds);
@@ -120,7 +121,8 @@ def main():
     mlsd = shared / "models" / "mlsd"
     ours_det = tplsd.Detector(model)
     ours_threshold = ours_det.spec["decode"]["threshold"]
-    ours = f"tplsd default ({ours_det.input_size[0]})"
+    # a candidate given by --model is named by its file, so that its row is not mistaken for the shipped model's
+    ours = f"{'tplsd default' if args.model is None else Path(args.model).name} ({ours_det.input_size[0]})"
     methods = {
         ours: detector_method(model, threshold=args.threshold),
         "OpenCV LSD (320)": lsd_method(),
