@@ -180,11 +180,11 @@ def main():
     for i in np.linspace(0, len(gt_real) - 1, args.overlays).round().astype(int):
         img, gt = img_real[i], gt_real[i]
         panels = []
-        for name, color in ((ours, (255, 64, 0)), ("OpenCV LSD (320)", (0, 160, 255)),
-                            ("M-LSD tiny (320)", (0, 200, 0))):
+        # each method at its own display threshold: the spec's, LSD's nfa 10, M-LSD's 0.1
+        for name, color, shown in ((ours, (255, 64, 0), ours_threshold), ("OpenCV LSD (320)", (0, 160, 255), 0.5),
+                                   ("M-LSD tiny (320)", (0, 200, 0), 0.1)):
             p = real_preds[name][i]
-            # each method at its own display threshold: the spec's, LSD's nfa 10, M-LSD's 0.1
-            keep = np.asarray(p["scores"]) >= (ours_threshold if name.startswith("tplsd") else 0.5 if "LSD (" in name else 0.1)
+            keep = np.asarray(p["scores"]) >= shown
             panels.append(overlay(img, np.asarray(p["lines"]).reshape(-1, 4)[keep], color))
         panels.append(overlay(img, gt["lines"], (255, 0, 255)))
         Image.fromarray(np.concatenate(panels, 1)).save(od / f"{Path(gt['filename']).stem}.png")
