@@ -1,5 +1,5 @@
 //! Decoding speed: one image at 256, 320 and 512 map sizes (also with every refinement on:
-//! `refine` with snap_px 3, extend_min_line 0.5, trim_min_line 0.5 and merge_px 1.5), and a batch
+//! `refine` with align_px 1.5, snap_px 3, extend_min_line 0.5, trim_min_line 0.5 and merge_px 1.5), and a batch
 //! of 64 with rayon.
 //! Maps mimic a model's output: mostly near zero, with a few thousand local peaks.
 
@@ -32,7 +32,14 @@ fn bench(c: &mut Criterion) {
         g.throughput(Throughput::Elements(1));
         g.bench_with_input(BenchmarkId::new("single", n), &m, |b, m| b.iter(|| decode(black_box(m), &cfg).unwrap()));
         let refine = DecodeConfig {
-            refine: Refine { snap_px: 3.0, extend_min_line: 0.5, trim_min_line: 0.5, merge_px: 1.5, ..Refine::OFF },
+            refine: Refine {
+                align_px: 1.5,
+                snap_px: 3.0,
+                extend_min_line: 0.5,
+                trim_min_line: 0.5,
+                merge_px: 1.5,
+                ..Refine::OFF
+            },
             ..cfg.clone()
         };
         g.bench_with_input(BenchmarkId::new("single_refine", n), &m, |b, m| {

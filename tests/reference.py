@@ -67,6 +67,44 @@ def bilinear(m, x, y):
     return v
 
 
+def align(seg, line, half, span=0.4, along=9, across=7, max_turn_deg=15.0):
+    """Segment [x1, y1, x2, y2] (map pixels, float32) turned and moved onto the principal axis of
+    the line map (probabilities): sampled (bilinear) on an along x across grid over t in
+    -span * L..span * L from the midpoint and o in -half..half across, weights value^2; the new
+    direction is the eigenvector of the largest eigenvalue of the weighted covariance, the
+    midpoint moves across to the weighted mean, the length is kept. Unchanged when L < 2, the
+    weights sum to nothing, the covariance is isotropic, or the turn exceeds max_turn_deg."""
+    a, b = np.array(seg[:2], np.float64), np.array(seg[2:], np.float64)
+    L = float(np.hypot(*(b - a)))
+    if L < 2 or half <= 0:
+        return seg
+    u = (b - a) / L
+    n = np.array([-u[1], u[0]])
+    m = (a + b) / 2
+    pts, ws = [], []
+    for i in range(along):
+        t = (2 * i / (along - 1) - 1) * span * L
+        for j in range(across):
+            o = (2 * j / (across - 1) - 1) * half
+            ws.append(bilinear(line, *(m + u * t + n * o)) ** 2)
+            pts.append((t, o))
+    P, w = np.array(pts), np.array(ws)
+    if not w.sum() > 1e-12:
+        return seg
+    mean = (P * w[:, None]).sum(0) / w.sum()
+    D = P - mean
+    cov = (D * w[:, None]).T @ D / w.sum()
+    vals, vecs = np.linalg.eigh(cov)
+    if not vals[1] - vals[0] > 1e-12:  # isotropic: no axis
+        return seg
+    d = vecs[:, 1] * (1 if vecs[0, 1] >= 0 else -1)  # (along, across) of the major axis, along >= 0
+    if not math.degrees(math.atan2(abs(d[1]), d[0])) <= max_turn_deg:
+        return seg
+    dirn = u * d[0] + n * d[1]
+    c = m + n * mean[1]
+    return [np.float32(v) for v in (*(c - dirn * L / 2), *(c + dirn * L / 2))]
+
+
 def snap(seg, line, reach, step=0.25, margin=0.15):
     """Segment [x1, y1, x2, y2] (map pixels, float32) moved sideways onto the ridge of the line map
     (probabilities): at k = max(6, floor(L / 2)) points along its middle 1 - 2 * margin, the offset
@@ -205,7 +243,7 @@ def merge(segs, tol, weight, angle_deg=3.0):
 
 
 def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold=0.25, top_k=None,
-           min_length=0.0, length_scale=0.0, snap_reach=0.0, extend_tau=0.0, trim_tau=0.0, merge_tol=0.0,
+           min_length=0.0, length_scale=0.0, align_half=0.0, snap_reach=0.0, extend_tau=0.0, trim_tau=0.0, merge_tol=0.0,
            merge_weight=0.2, scale=(1.0, 1.0), clip=True, canonical=True, nms=nms_keep):
     """TP-LSD / M-LSD decoding, step by step."""
     root = root.astype(np.float32)
@@ -239,6 +277,8 @@ def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold
         found.sort(key=lambda t: -t[1])  # stable: ties keep the peaks' order
     segs = []
     for m, s in found:
+        if align_half > 0:
+            m = align(m, f(line), align_half)
         if snap_reach > 0:
             m = snap(m, f(line), snap_reach)
         if extend_tau > 0:

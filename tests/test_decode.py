@@ -195,7 +195,7 @@ def _ridged_maps(rng, h, w, passes, logits=False):
     return (root * 8 - 4, line * 8 - 4, disp) if logits else (root, line, disp)
 
 
-REFINE = ("snap_px", "extend_min_line", "trim_min_line", "merge_px", "merge_weight")
+REFINE = ("align_px", "snap_px", "extend_min_line", "trim_min_line", "merge_px", "merge_weight")
 
 
 def _options(cfg, without=()):
@@ -210,7 +210,8 @@ def _rust_and_reference(root, disp, line, cfg):
     (flat: the refinements' fields beside the others; the reference has no ``dedupe``)."""
     kw = _ref_kwargs(_options(cfg, REFINE))
     kw["threshold"] = 0.0
-    ref = ref_decode(root, disp, line, snap_reach=cfg.get("snap_px", 0.0), extend_tau=cfg.get("extend_min_line", 0.0),
+    ref = ref_decode(root, disp, line, align_half=cfg.get("align_px", 0.0), snap_reach=cfg.get("snap_px", 0.0),
+                     extend_tau=cfg.get("extend_min_line", 0.0),
                      trim_tau=cfg.get("trim_min_line", 0.0), merge_tol=cfg.get("merge_px", 0.0),
                      merge_weight=np.float32(cfg.get("merge_weight", 0.2)), **kw)
     return tplsd.decode(root, disp, line, threshold=0.0, **_options(cfg)), ref
@@ -239,6 +240,51 @@ def test_snap_equals_reference_on_random_maps(cfg, seed):
         np.testing.assert_allclose(along(got[:, :2] - a), 0, atol=1e-3)
         np.testing.assert_allclose(along(got[:, 2:] - b), 0, atol=1e-3)
         assert np.abs(got - plain).max() <= cfg["snap_px"] + 1e-3
+
+
+@pytest.mark.parametrize("cfg", [dict(align_px=1.5), dict(align_px=1.0, scale=(2.0, 1.5)), dict(align_px=2.0, logits=True),
+                                 dict(align_px=1.5, snap_px=2.0, clip=False, canonical_order=False)])
+@pytest.mark.parametrize("seed", range(4))
+def test_align_equals_reference_on_random_maps(cfg, seed):
+    rng = np.random.default_rng(200 + seed)
+    h, w = [(64, 64), (40, 90), (96, 48), (24, 60)][seed]
+    root, line, disp = _ridged_maps(rng, h, w, seed % 3 + 1, cfg.get("logits", False))
+    (got, scores), (ref, ref_scores) = _rust_and_reference(root, disp, line, cfg)
+    plain, _ = tplsd.decode(root, disp, line, threshold=0.0, **_options(cfg, ["align_px"]))
+    assert got.shape == ref.shape == plain.shape and len(got) > 20
+    np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0)
+    np.testing.assert_array_max_ulp(scores, ref_scores, maxulp=2)
+    moved = np.abs(got - plain).max(1) > 1e-3
+    assert moved.sum() >= 5, "align should move some segments on maps with ridges"
+    if "snap_px" not in cfg:  # aligning keeps each segment's length (before clipping to the image)
+        unclipped = dict(_options(cfg), clip=False)
+        aligned, _ = tplsd.decode(root, disp, line, threshold=0.0, **unclipped)
+        before, _ = tplsd.decode(root, disp, line, threshold=0.0, **dict(unclipped, refine={}))
+        sx, sy = cfg.get("scale", (1.0, 1.0))
+        length = lambda s: np.hypot((s[:, 2] - s[:, 0]) / sx, (s[:, 3] - s[:, 1]) / sy)  # in map pixels
+        np.testing.assert_allclose(length(aligned), length(before), rtol=1e-4, atol=1e-3)
+
+
+def test_align_turns_a_segment_onto_a_tilted_ridge_and_leaves_a_crossing_one():
+    h, w = 64, 96
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    ridge = 30.6 + 0.05 * (xx - 48)  # a slightly tilted line
+    line = np.exp(-0.5 * ((yy - ridge) / 0.8) ** 2).astype(np.float32)
+    root = np.zeros((h, w), np.float32)
+    root[32, 48] = 0.9
+    disp = np.zeros((4, h, w), np.float32)
+    disp[:, 32, 48] = [-20, -1, 20, -1]  # decodes to (28, 31) - (68, 31): level, and off the ridge
+    plain, _ = tplsd.decode(root, disp, line, alpha=0.0)
+    assert plain.tolist() == [[28.0, 31.0, 68.0, 31.0]]
+    (x1, y1, x2, y2), = tplsd.decode(root, disp, line, alpha=0.0, refine={"align_px": 2.0})[0].tolist()
+    assert abs((y2 - y1) / (x2 - x1) - 0.05) < 0.01  # the ridge's slope
+    assert abs((y1 + y2) / 2 - 30.6) < 0.1 and abs((x1 + x2) / 2 - 48) < 0.1  # through the ridge at x = 48
+    assert abs(np.hypot(x2 - x1, y2 - y1) - 40) < 1e-3  # the same length
+    # a ridge across the segment would turn it by 90 degrees: it stays
+    across = np.exp(-0.5 * ((xx - 48) / 0.8) ** 2).astype(np.float32)
+    assert tplsd.decode(root, disp, across, alpha=0.0, refine={"align_px": 2.0})[0].tolist() == plain.tolist()
+    with pytest.raises(tplsd.InvalidValueError, match="refine.align_px"):
+        tplsd.decode(root, disp, line, refine={"align_px": -1.0})
 
 
 def test_snap_moves_a_segment_sideways_onto_the_ridge():

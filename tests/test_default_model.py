@@ -105,9 +105,9 @@ def test_cli_detect_refuses_inputs_whose_outputs_would_collide(tmp_path, capsys)
     assert capsys.readouterr().out.count("segments") == 2
 
 
-def test_snap_extend_and_trim_on_the_default_models_maps_equal_the_reference(shared):
-    """Rust's snap, extend and trim against the plain reference on real maps: the packaged model's
-    outputs on the example scene and on two real Wireframe images."""
+def test_refinements_on_the_default_models_maps_equal_the_reference(shared):
+    """Rust's align, snap, extend and trim against the plain reference on real maps: the packaged
+    model's outputs on the example scene and on two real Wireframe images."""
     import numpy as np
     from reference import decode as ref_decode
 
@@ -118,12 +118,13 @@ def test_snap_extend_and_trim_on_the_default_models_maps_equal_the_reference(sha
         o = det.run(path)
         root, disp, line = o["root"][0, 0], o["disp"][0], o["line"][0, 0]
         plain, _ = tplsd.decode(root, disp, line, threshold=0.01)
-        for snap, extend, trim in ((3.0, 0.0, 0.0), (3.0, 0.5, 0.0), (3.0, 0.5, 0.5)):
-            refine = tplsd.Refine(snap_px=snap, extend_min_line=extend, trim_min_line=trim)
+        for align, snap, extend, trim in ((1.5, 0.0, 0.0, 0.0), (0.0, 3.0, 0.0, 0.0), (0.0, 3.0, 0.5, 0.0),
+                                          (0.0, 3.0, 0.5, 0.5), (1.5, 3.0, 0.5, 0.5)):
+            refine = tplsd.Refine(align_px=align, snap_px=snap, extend_min_line=extend, trim_min_line=trim)
             got, scores = tplsd.decode(root, disp, line, threshold=0.01, refine=refine)
-            ref, ref_scores = ref_decode(root, disp, line, threshold=0.01, snap_reach=snap, extend_tau=extend,
-                                         trim_tau=trim)
+            ref, ref_scores = ref_decode(root, disp, line, threshold=0.01, align_half=align, snap_reach=snap,
+                                         extend_tau=extend, trim_tau=trim)
             np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0, err_msg=str(path))
             np.testing.assert_array_equal(scores, ref_scores)
             changed = np.abs(got - plain).max(1) > 1e-3
-            assert changed.mean() > 0.3, (path, snap, extend, trim, changed.mean())
+            assert changed.mean() > 0.3, (path, align, snap, extend, trim, changed.mean())

@@ -25,6 +25,7 @@ fuzz_target!(|data: &[u8]| {
     cfg.refine.trim_min_line = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
     cfg.refine.merge_px = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
     cfg.refine.merge_weight = b.value();
+    cfg.refine.align_px = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
     cfg.scale = [b.value(), b.value()];
     cfg.clip = b.u8() % 2 == 0;
     cfg.canonical_order = b.u8() % 2 == 0;

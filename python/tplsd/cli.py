@@ -38,6 +38,8 @@ def _decoder_flags(args: argparse.Namespace) -> dict:
 
 # The flags of the refine group, one per field: (field, metavar, what it does, default).
 _REFINE_FLAGS = (
+    ("align_px", "D", "turn and move segments onto the line map's principal axis within D map pixels of them",
+     "0 = off"),
     ("snap_px", "D", "move segments sideways onto the line map's ridge, at most D map pixels", "0 = off"),
     ("extend_min_line", "V", "grow segment ends along the line map's ridge while it stays above the line-map value V",
      "0 = off"),

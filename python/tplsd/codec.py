@@ -27,10 +27,15 @@ Scale = Union[float, Tuple[float, float]]
 class Refine(TypedDict, total=False):
     """The refinements (``DecodeOptions.refine``), in the order they run; each is off at 0, and a
     group given in part keeps the spec's other values. ``_px`` are map pixels, ``_min_line``
-    line-map values (probabilities in [0, 1]). ``snap_px``, ``extend_min_line`` and
+    line-map values (probabilities in [0, 1]). ``align_px``, ``snap_px``, ``extend_min_line`` and
     ``trim_min_line`` need ``line``.
 
-    - ``snap_px`` move each segment sideways onto the line map's ridge, at most this many map
+    - ``align_px`` turn and move each segment onto the principal axis of the line map in a band
+      this many map pixels either side of its middle 80% (the axis of the samples' second moments,
+      weighted by the squared line-map value; the midpoint moves across to their weighted mean, the
+      length is kept; segments shorter than 2 map pixels, bands without a line and turns over 15
+      degrees are left as they are)
+    - ``snap_px`` then move each segment sideways onto the line map's ridge, at most this many map
       pixels at either end (a weighted straight-line fit of the ridge along the segment's middle
       70%; the length is kept)
     - ``extend_min_line`` then grow each end straight on while the line map's ridge continues ahead
@@ -49,6 +54,7 @@ class Refine(TypedDict, total=False):
       probabilities (in [0, 1]; 0.2; 0 merges without changing scores)
     """
 
+    align_px: float
     snap_px: float
     extend_min_line: float
     trim_min_line: float

@@ -87,10 +87,10 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
     "run": {"seed": 0, "workers": 2, "threads": 0, "amp": True, "log_every": 20, "checkpoint_every": 200,
             "val_every": 10, "device": "auto", "max_steps": 0},  # max_steps: stop (resumably) after N steps
     # validation decoding (tplsd.DecodeOptions); dedupe > 0 (map pixels) for models trained with
-    # targets.along_radius > 0; [decode.refine] (tplsd.Refine) moves, grows and pulls back segments
-    # along the line map's ridge and merges those lying along a better one
+    # targets.along_radius > 0; [decode.refine] (tplsd.Refine) turns, moves, grows and pulls back
+    # segments along the line map's ridge and merges those lying along a better one
     "decode": {"threshold": 0.01, "alpha": 0.5, "nms_kernel": 5, "length_scale": 0.0, "dedupe": 0.0,
-               "refine": {"snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
+               "refine": {"align_px": 0.0, "snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
                           "merge_weight": 0.2}},
 }
 

@@ -31,7 +31,7 @@ pub struct DecodeConfig {
     /// away from the midpoint repeat the segment. 0 disables it (TP-LSD, M-LSD).
     pub dedupe: f32,
     /// Refinements of each segment on the line map and merging, applied after the length filter
-    /// in a fixed order (snap, extend, trim; then `dedupe`; then merge); all off by default.
+    /// in a fixed order (align, snap, extend, trim; then `dedupe`; then merge); all off by default.
     pub refine: Refine,
     /// Map-to-image scale `[sx, sy]`: image coordinate = map coordinate * scale. Deserialises
     /// from a pair or from one number for both axes.
@@ -45,11 +45,19 @@ pub struct DecodeConfig {
 
 /// The refinements, in the order they run. The names carry their units: `_px` are map pixels,
 /// `_min_line` are line-map values (probabilities, in [0, 1]), `merge_weight` is a weight in
-/// [0, 1]. `snap_px`, `extend_min_line` and `trim_min_line` need a line map. TP-LSD and M-LSD use
-/// none of them ([`Refine::OFF`]).
+/// [0, 1]. `align_px`, `snap_px`, `extend_min_line` and `trim_min_line` need a line map. TP-LSD
+/// and M-LSD use none of them ([`Refine::OFF`]).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Refine {
+    /// When positive, turn and move each segment onto the principal axis of the line map around
+    /// it: the line map is sampled on a grid over the segment's middle 80% and this many map
+    /// pixels either side of it, and the axis of the samples' second moments (weighted by the
+    /// squared line-map value) gives the new direction; the midpoint moves across the segment to
+    /// the samples' weighted mean, and the length does not change. A segment shorter than 2 map
+    /// pixels, one whose band holds no line or no axis (the moments the same in every direction),
+    /// and one the axis would turn by more than 15 degrees are left as they are. 0 disables it.
+    pub align_px: f32,
     /// When positive, move each segment sideways onto the ridge of the line map, at most this many
     /// map pixels at either end: the ridge's offset across the segment, found at points along its
     /// middle 70% (to a sub-pixel peak), is fitted with a straight line (weighted by the line
@@ -83,8 +91,14 @@ pub struct Refine {
 
 impl Refine {
     /// No refinement (TP-LSD's and M-LSD's decoding); `merge_weight` 0.2 for when merging is on.
-    pub const OFF: Refine =
-        Refine { snap_px: 0.0, extend_min_line: 0.0, trim_min_line: 0.0, merge_px: 0.0, merge_weight: 0.2 };
+    pub const OFF: Refine = Refine {
+        align_px: 0.0,
+        snap_px: 0.0,
+        extend_min_line: 0.0,
+        trim_min_line: 0.0,
+        merge_px: 0.0,
+        merge_weight: 0.2,
+    };
 }
 
 impl Default for Refine {
@@ -136,11 +150,12 @@ impl DecodeConfig {
         }
     }
 
-    /// The first setting that is on and needs a line map (`refine.snap_px`, `refine.extend_min_line`,
-    /// `refine.trim_min_line`), with its value.
+    /// The first setting that is on and needs a line map (`refine.align_px`, `refine.snap_px`,
+    /// `refine.extend_min_line`, `refine.trim_min_line`), with its value.
     pub fn needs_line_map(&self) -> Option<(&'static str, f32)> {
         let r = &self.refine;
         [
+            ("refine.align_px", r.align_px),
             ("refine.snap_px", r.snap_px),
             ("refine.extend_min_line", r.extend_min_line),
             ("refine.trim_min_line", r.trim_min_line),
@@ -169,6 +184,7 @@ impl DecodeConfig {
         non_negative("length_scale", self.length_scale)?;
         non_negative("dedupe", self.dedupe)?;
         let r = &self.refine;
+        non_negative("refine.align_px", r.align_px)?;
         non_negative("refine.snap_px", r.snap_px)?;
         non_negative("refine.extend_min_line", r.extend_min_line)?;
         non_negative("refine.trim_min_line", r.trim_min_line)?;
@@ -212,6 +228,7 @@ mod tests {
             ("length_scale", DecodeConfig { length_scale: -1.0, ..base.clone() }),
             ("length_scale", DecodeConfig { length_scale: f32::NAN, ..base.clone() }),
             ("dedupe", DecodeConfig { dedupe: -0.5, ..base.clone() }),
+            ("refine.align_px", DecodeConfig { refine: Refine { align_px: -1.0, ..Refine::OFF }, ..base.clone() }),
             ("refine.snap_px", DecodeConfig { refine: Refine { snap_px: f32::NAN, ..Refine::OFF }, ..base.clone() }),
             (
                 "refine.extend_min_line",
@@ -240,8 +257,10 @@ mod tests {
         assert_eq!(DecodeConfig::preset("mlsd").unwrap(), DecodeConfig::mlsd());
         assert!(DecodeConfig::preset("nope").unwrap_err().to_string().contains("nope"));
         assert_eq!(DecodeConfig::mlsd().needs_line_map(), None);
-        let extend = DecodeConfig { refine: Refine { extend_min_line: 0.5, ..Refine::OFF }, ..base };
+        let extend = DecodeConfig { refine: Refine { extend_min_line: 0.5, ..Refine::OFF }, ..base.clone() };
         assert_eq!(extend.needs_line_map(), Some(("refine.extend_min_line", 0.5)));
+        let align = DecodeConfig { refine: Refine { align_px: 1.5, ..Refine::OFF }, ..base };
+        assert_eq!(align.needs_line_map(), Some(("refine.align_px", 1.5)));
     }
 
     #[test]
@@ -267,7 +286,7 @@ mod tests {
         let json = serde_json::to_string(&Refine::OFF).unwrap();
         assert_eq!(
             json,
-            r#"{"snap_px":0.0,"extend_min_line":0.0,"trim_min_line":0.0,"merge_px":0.0,"merge_weight":0.2}"#
+            r#"{"align_px":0.0,"snap_px":0.0,"extend_min_line":0.0,"trim_min_line":0.0,"merge_px":0.0,"merge_weight":0.2}"#
         );
         // the names before the group are not read as it
         let e = serde_json::from_str::<DecodeConfig>(r#"{"snap": 1.0}"#).unwrap_err().to_string();

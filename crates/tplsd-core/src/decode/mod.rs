@@ -11,9 +11,10 @@
 //!    pixels; segments not longer than `min_length` map pixels are dropped; with `length_scale > 0`
 //!    (not in the paper) each score is multiplied by `1 - exp(-length / length_scale)`, those not
 //!    above `threshold` are dropped and the rest re-ranked (stable: ties keep the peaks' order);
-//! 5. with a line map and [`Refine`]'s `snap_px`, `extend_min_line` or `trim_min_line` on (not in
-//!    the paper), each segment is moved sideways onto the line map's ridge, its ends grown along
-//!    the ridge, and ends past the ridge pulled back, in that order;
+//! 5. with a line map and [`Refine`]'s `align_px`, `snap_px`, `extend_min_line` or `trim_min_line`
+//!    on (not in the paper), each segment is turned and moved onto the principal axis of the line
+//!    map around it, moved sideways onto the line map's ridge, its ends grown along the ridge, and
+//!    ends past the ridge pulled back, in that order;
 //! 6. with `dedupe > 0` (not in the paper), a segment whose two endpoints both lie within `dedupe`
 //!    map pixels of a better segment already kept is dropped as a duplicate or a piece of it;
 //! 7. with `refine.merge_px > 0` (not in the paper), the segments left are merged in score order:
@@ -40,7 +41,7 @@ pub use peaks::{Peak, peaks};
 use crate::{Error, Result, Segment};
 use merge::merge;
 use peaks::{key_index, key_score, select, sort_keys};
-use refine::{extend, snap, trim};
+use refine::{align, extend, snap, trim};
 
 /// Decodes one image's maps into segments sorted by descending score.
 ///
@@ -101,6 +102,9 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
         let refinable = m.length() <= reach_limit;
         if let Some(line) = maps.line.as_ref().filter(|_| refinable) {
             let r = &cfg.refine;
+            if r.align_px > 0.0 {
+                m = align(m, line, cfg.logits, r.align_px);
+            }
             if r.snap_px > 0.0 {
                 // The reach is sampled across the segment: beyond the map's size it finds nothing
                 // more (and a reach of 1e30 never returned; found by fuzzing).

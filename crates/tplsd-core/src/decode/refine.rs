@@ -1,10 +1,20 @@
-//! Step 5: moving segments onto the line map's ridge (`snap`), growing their ends along it
-//! (`extend`) and pulling back ends past it (`trim`).
+//! Step 5: turning and moving segments onto the line map's principal axis around them (`align`),
+//! moving them sideways onto its ridge (`snap`), growing their ends along it (`extend`) and
+//! pulling back ends past it (`trim`).
 
 use ndarray::ArrayView2;
 
 use super::peaks::sigmoid;
 use crate::Segment;
+
+/// The share of a segment's length either side of its midpoint that [`align`] samples (its middle
+/// 80%): near the ends, the lines it meets would pull the axis.
+const ALIGN_SPAN: f64 = 0.4;
+/// The grid [`align`] samples: points along the segment, and offsets across it.
+const ALIGN_ALONG: usize = 9;
+const ALIGN_ACROSS: usize = 7;
+/// The largest turn [`align`] makes, in degrees: beyond it the axis is another line's.
+const ALIGN_MAX_TURN_DEG: f64 = 15.0;
 
 /// Spacing of the offsets [`snap`] tries across a segment, in map pixels.
 const SNAP_STEP: f64 = 0.25;
@@ -50,6 +60,54 @@ fn peak_across(
         }
     }
     (jm, vm)
+}
+
+/// `seg` (map pixels) turned and moved onto the principal axis of the line map within `half` map
+/// pixels of it; see [`Refine::align_px`](super::Refine::align_px).
+pub(super) fn align(seg: Segment, line: &ArrayView2<f32>, logits: bool, half: f32) -> Segment {
+    let (a, b) = (seg.start.as_dvec2(), seg.end.as_dvec2());
+    let len = a.distance(b);
+    if len < 2.0 || half <= 0.0 {
+        return seg;
+    }
+    let (u, half) = ((b - a) / len, half as f64);
+    let n = glam::DVec2::new(-u.y, u.x);
+    let m = (a + b) / 2.0;
+    // Weighted moments in the segment's own frame: t along it, o across it, from the midpoint.
+    let (mut sw, mut st, mut so, mut stt, mut sto, mut soo) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for i in 0..ALIGN_ALONG {
+        let t = (2.0 * i as f64 / (ALIGN_ALONG - 1) as f64 - 1.0) * ALIGN_SPAN * len;
+        for j in 0..ALIGN_ACROSS {
+            let o = (2.0 * j as f64 / (ALIGN_ACROSS - 1) as f64 - 1.0) * half;
+            let v = bilinear(line, m + u * t + n * o, logits);
+            let w = v * v;
+            sw += w;
+            st += w * t;
+            so += w * o;
+            stt += w * t * t;
+            sto += w * t * o;
+            soo += w * o * o;
+        }
+    }
+    if sw.is_nan() || sw <= 1e-12 {
+        return seg; // no line in the band
+    }
+    let (mt, mo) = (st / sw, so / sw);
+    let (ctt, cto, coo) = (stt / sw - mt * mt, sto / sw - mt * mo, soo / sw - mo * mo);
+    // No axis when the covariance is isotropic (e.g. all the weight at one sample).
+    let spread = ((ctt - coo).powi(2) + 4.0 * cto * cto).sqrt();
+    if spread.is_nan() || spread <= 1e-12 {
+        return seg;
+    }
+    // The major axis of the covariance, as an angle from the segment's direction.
+    let turn = 0.5 * (2.0 * cto).atan2(ctt - coo);
+    if turn.is_nan() || turn.abs() > ALIGN_MAX_TURN_DEG.to_radians() {
+        return seg;
+    }
+    let d = u * turn.cos() + n * turn.sin();
+    let c = m + n * mo;
+    let (p, q) = ((c - d * (len / 2.0)).as_vec2(), (c + d * (len / 2.0)).as_vec2());
+    Segment::new(p.x, p.y, q.x, q.y, seg.score)
 }
 
 /// `seg` (map pixels) moved sideways onto the line map's ridge; see [`DecodeConfig::snap`].
@@ -191,6 +249,44 @@ mod tests {
         let none = Maps::new(root.view(), disp.view(), None).unwrap();
         let e = decode(&none, &cfg(3.0)).unwrap_err();
         assert!(e.to_string().contains("needs a line map"), "{e}");
+    }
+
+    #[test]
+    fn align_turns_and_moves_a_segment_onto_the_line_maps_axis() {
+        let (h, w) = (64, 96);
+        // A ridge along y = 30.6 + 0.05 (x - 48); the decoded segment runs along y = 31.
+        let line = Array2::from_shape_fn((h, w), |(y, x)| {
+            let d = (y as f32 - (30.6 + 0.05 * (x as f32 - 48.0))) / 0.8;
+            (-0.5 * d * d).exp()
+        });
+        let mut root = Array2::<f32>::zeros((h, w));
+        root[[32, 48]] = 0.9;
+        let mut disp = Array3::<f32>::zeros((4, h, w));
+        for (c, v) in [-20.0, -1.0, 20.0, -1.0].into_iter().enumerate() {
+            disp[[c, 32, 48]] = v;
+        }
+        let maps = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
+        let at = |align_px: f32| {
+            let cfg = DecodeConfig { alpha: 0.0, refine: Refine { align_px, ..Refine::OFF }, ..DecodeConfig::tplsd() };
+            decode(&maps, &cfg).unwrap()[0].to_array()
+        };
+        assert_eq!(at(0.0), [28.0, 31.0, 68.0, 31.0]);
+        let [x1, y1, x2, y2] = at(2.0);
+        // onto the ridge: its slope, through its point at the midpoint's x, the same length
+        let slope = (y2 - y1) / (x2 - x1);
+        assert!((slope - 0.05).abs() < 0.01, "slope {slope}");
+        assert!(((y1 + y2) / 2.0 - 30.6).abs() < 0.1, "{y1} {y2}");
+        assert!((((x2 - x1).powi(2) + (y2 - y1).powi(2)).sqrt() - 40.0).abs() < 1e-3);
+        // a band with no line in it leaves the segment as it is
+        let flat = Array2::<f32>::zeros((h, w));
+        let none = Maps::new(root.view(), disp.view(), Some(flat.view())).unwrap();
+        // (PFM off: the score is the root's alone)
+        let cfg = DecodeConfig { alpha: 0.0, refine: Refine { align_px: 2.0, ..Refine::OFF }, ..DecodeConfig::tplsd() };
+        assert_eq!(decode(&none, &cfg).unwrap()[0].to_array(), at(0.0));
+        // a line across the segment (over 15 degrees away) does not turn it
+        let across = Array2::from_shape_fn((h, w), |(_, x)| (-0.5 * ((x as f32 - 48.0) / 0.8).powi(2)).exp());
+        let maps = Maps::new(root.view(), disp.view(), Some(across.view())).unwrap();
+        assert_eq!(decode(&maps, &cfg).unwrap()[0].to_array(), at(0.0));
     }
 
     #[test]

@@ -100,7 +100,8 @@ pub struct ModelSpec {
 
 impl ModelSpec {
     /// Checks decoder settings for this model: their ranges, and that what they need exists
-    /// (`refine.snap_px`, `refine.extend_min_line` and `refine.trim_min_line` need a line output).
+    /// (`refine.align_px`, `refine.snap_px`, `refine.extend_min_line` and `refine.trim_min_line` need
+    /// a line output).
     pub fn check_decode(&self, cfg: &DecodeConfig) -> Result<()> {
         cfg.validate()?;
         match (&self.line_output, cfg.needs_line_map()) {
@@ -254,11 +255,17 @@ mod tests {
             "decode": {"threshold": 0.7738820314407349, "snap": 1.0, "extend": 0.5, "trim": 0.25, "merge": 1.5,
                        "merge_weight": 0.3, "scale": [1.0, 1.0]}}"#;
         let spec = ModelSpec::from_json(old, Path::new("old.json")).unwrap();
-        let refine =
-            Refine { snap_px: 1.0, extend_min_line: 0.5, trim_min_line: 0.25, merge_px: 1.5, merge_weight: 0.3 };
+        let refine = Refine {
+            align_px: 0.0,
+            snap_px: 1.0,
+            extend_min_line: 0.5,
+            trim_min_line: 0.25,
+            merge_px: 1.5,
+            merge_weight: 0.3,
+        };
         assert_eq!(spec.decode, DecodeConfig { threshold: 0.773_882_03, refine, ..DecodeConfig::tplsd() });
         // written back in the new layout, and read again
-        assert!(spec.to_json().contains(r#""refine":{"snap_px":1.0"#), "{}", spec.to_json());
+        assert!(spec.to_json().contains(r#""refine":{"align_px":0.0,"snap_px":1.0"#), "{}", spec.to_json());
         assert_eq!(ModelSpec::from_json(&spec.to_json(), Path::new("new.json")).unwrap(), spec);
         let both = old.replace(r#""merge": 1.5,"#, r#""merge": 1.5, "refine": {"merge_px": 2},"#);
         let e = ModelSpec::from_json(&both, Path::new("both.json")).unwrap_err().to_string();
