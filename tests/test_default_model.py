@@ -14,12 +14,12 @@ import tplsd.metrics as M
 from tplsd.cli import main
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
-# no length_scale, no dedupe and no refinement (snap_px, extend_min_line, trim_min_line, merge_px; merge_weight 0.2)
+# no length_scale, no dedupe; of the refinements only align_px 1.5 (merge_weight 0.2, unused)
 DECODING = {"length_scale": 0.0, "dedupe": 0.0,
-            "refine": {"snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
+            "refine": {"align_px": 1.5, "snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
                        "merge_weight": pytest.approx(0.2)}}
 # The previous default model on the 49 images, from its model card.
-PREVIOUS = {"sAP10": 42.2, "LAP": 43.0, "FH": 0.740}  # the four-stage `mobile-mlsd` model at 352, shipped before (MODEL_CARD.md)
+PREVIOUS = {"sAP10": 43.6, "LAP": 43.5, "FH": 0.744}  # the same weights without align_px, shipped before (MODEL_CARD.md)
 
 
 def test_default_model_is_packaged_and_small():
@@ -45,7 +45,7 @@ def test_detect_without_a_model_uses_the_default():
     full = tplsd.detect(EXAMPLES / "room.png", threshold=0.01)
     rep = M.evaluate([{"filename": "room.png", "lines": full.lines, "scores": full.scores}], example_gt(),
                      metrics=("sap",))
-    assert rep["sAP10"] > 55, rep["sAP10"]  # 59.9 when the model was made (the previous one: 58.1)
+    assert rep["sAP10"] > 57, rep["sAP10"]  # 61.5 when the model was made (the previous one: 59.9)
 
 
 def test_cli_detect_without_model(tmp_path, capsys):
@@ -83,7 +83,7 @@ def test_default_model_beats_lsd_and_the_previous_default_on_real_images(shared)
         rep[name] = {k: r[k] for k in ("sAP10", "LAP", "FH")}
     assert all(rep["ours"][k] > rep["lsd"][k] for k in ("sAP10", "LAP", "FH")), rep
     assert all(rep["ours"][k] > PREVIOUS[k] for k in ("sAP10", "LAP", "FH")), rep
-    band = {"sAP10": 43.1, "LAP": 43.2, "FH": 0.742}  # measured: 43.6 / 43.5 / 0.744 (MODEL_CARD.md)
+    band = {"sAP10": 43.7, "LAP": 44.8, "FH": 0.751}  # measured: 43.9 / 45.1 / 0.753 (MODEL_CARD.md)
     assert all(rep["ours"][k] > band[k] for k in ("sAP10", "LAP", "FH")), rep
 
 

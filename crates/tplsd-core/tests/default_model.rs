@@ -20,7 +20,8 @@ fn embedded_model_finds_the_example_scene_lines() {
     assert_eq!(det.input_size(), [352, 352]);
     assert_eq!(det.spec().family, "tplsd-default");
     // The decoding chosen on the validation split (MODEL_CARD.md, "Decoding").
-    assert_eq!((det.spec().decode.alpha, det.spec().decode.nms_kernel), (0.0, 3));
+    let d = &det.spec().decode;
+    assert_eq!((d.alpha, d.nms_kernel, d.refine.align_px), (0.0, 3, 1.5));
 
     let examples = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../examples");
     let image = open_image(examples.join("room.png")).unwrap();
@@ -47,5 +48,5 @@ fn embedded_model_finds_the_example_scene_lines() {
     let sample = Sample { filename: "room.png", width: 480.0, height: 360.0, gt: &gt, pred: &pred, scores: &scores };
     let report = evaluate(&[sample], &EvalConfig::default()).unwrap();
     let sap10 = report.sap[&10].ap;
-    assert!(sap10 > 55.0, "sAP10 {sap10:.1} on the example scene (59.9 when the model was made)");
+    assert!(sap10 > 57.0, "sAP10 {sap10:.1} on the example scene (61.5 when the model was made)");
 }
