@@ -9,7 +9,7 @@ same file) and M-LSD tiny 512 on every image, and stores:
 
 - each image's raw maps, then what ``tplsd.decode`` makes of them under several decoder settings
   (the spec's own, a low threshold, ``top_k`` and ``min_length``, ``dedupe``, and every refinement:
-  ``refine``: snapping, extending, trimming, merging), what ``decode_batch`` makes of the same maps,
+  ``refine``: aligning, snapping, extending, trimming, merging), what ``decode_batch`` makes of the same maps,
   ``tplsd.peaks``, and ``Detector.detect`` from the file path;
 - the full ``tplsd.metrics.evaluate`` report (sAP, LAP and FH with its curves) of the
   low-threshold predictions of both models against the ground truth, as JSON.
@@ -36,6 +36,7 @@ SETTINGS = {
     "low": {"threshold": 0.01},
     "topk": {"threshold": 0.01, "top_k": 50, "min_length": 8.0},
     "dedupe": {"threshold": 0.05, "dedupe": 2.0},
+    "align": {"threshold": 0.05, "refine": {"align_px": 2.0}},
     "refine": {"threshold": 0.05, "refine": {"snap_px": 3.0, "extend_min_line": 0.5, "trim_min_line": 0.5}},
     "merge": {"threshold": 0.05, "refine": {"snap_px": 3.0, "merge_px": 1.5, "merge_weight": 0.2}},
     "noclip": {"threshold": 0.05, "clip": False, "canonical_order": False, "scale": (1.5, 2.0)},
@@ -54,7 +55,7 @@ def record(out: Path, shared: Path, model: str | None) -> None:
         decode_spec = "mlsd" if spec == "mlsd" else None
         settings = SETTINGS
         if names[2] is None:  # M-LSD has no line map for the refinements
-            line_map = ("snap_px", "extend_min_line", "trim_min_line")
+            line_map = ("align_px", "snap_px", "extend_min_line", "trim_min_line")
             settings = {k: {**opts, "refine": {o: v for o, v in opts["refine"].items() if o not in line_map}}
                         if "refine" in opts else opts for k, opts in SETTINGS.items()}
         preds, batch = [], {k: [] for k in settings}
