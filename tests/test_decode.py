@@ -217,21 +217,28 @@ def _rust_and_reference(root, disp, line, cfg):
     return tplsd.decode(root, disp, line, threshold=0.0, **_options(cfg)), ref
 
 
-@pytest.mark.parametrize("cfg", [dict(snap_px=3.0), dict(snap_px=1.0, scale=(2.0, 1.5)), dict(snap_px=2.0, logits=True),
-                                 dict(snap_px=3.0, clip=False, canonical_order=False)])
-@pytest.mark.parametrize("seed", range(4))
-def test_snap_equals_reference_on_random_maps(cfg, seed):
-    rng = np.random.default_rng(100 + seed)
-    h, w = [(64, 64), (40, 90), (96, 48), (24, 60)][seed]
-    root, line, disp = _ridged_maps(rng, h, w, seed % 3 + 1, cfg.get("logits", False))
+def _refinement_equals_reference(cfg, field, rng, shape, passes):
+    """Ridged random maps of ``shape`` decoded with ``cfg``: Rust equal to the reference, and the
+    refinement ``field`` moving some segments. Returns ``(root, line, disp)``, the segments and
+    the same decoding without ``field``."""
+    root, line, disp = _ridged_maps(rng, *shape, passes, cfg.get("logits", False))
     (got, scores), (ref, ref_scores) = _rust_and_reference(root, disp, line, cfg)
-    plain, _ = tplsd.decode(root, disp, line, threshold=0.0, **_options(cfg, ["snap_px"]))
+    plain, _ = tplsd.decode(root, disp, line, threshold=0.0, **_options(cfg, [field]))
     assert got.shape == ref.shape == plain.shape and len(got) > 20
     # float64 inside both (equal here to the last bit without logits, where the sigmoids may differ)
     np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0)
     np.testing.assert_array_max_ulp(scores, ref_scores, maxulp=2)  # two roundings of exp (logits)
     moved = np.abs(got - plain).max(1) > 1e-3
-    assert moved.sum() >= 5, "snap should move some segments on maps with ridges"
+    assert moved.sum() >= 5, f"{field} should move some segments on maps with ridges"
+    return (root, line, disp), got, plain
+
+
+@pytest.mark.parametrize("cfg", [dict(snap_px=3.0), dict(snap_px=1.0, scale=(2.0, 1.5)), dict(snap_px=2.0, logits=True),
+                                 dict(snap_px=3.0, clip=False, canonical_order=False)])
+@pytest.mark.parametrize("seed", range(4))
+def test_snap_equals_reference_on_random_maps(cfg, seed):
+    shape = [(64, 64), (40, 90), (96, 48), (24, 60)][seed]
+    _, got, plain = _refinement_equals_reference(cfg, "snap_px", np.random.default_rng(100 + seed), shape, seed % 3 + 1)
     # sideways only: each end moves across the original segment, by at most the reach (map pixels)
     if not cfg.get("clip", True):
         a, b = plain[:, :2], plain[:, 2:]
@@ -246,16 +253,9 @@ def test_snap_equals_reference_on_random_maps(cfg, seed):
                                  dict(align_px=1.5, snap_px=2.0, clip=False, canonical_order=False)])
 @pytest.mark.parametrize("seed", range(4))
 def test_align_equals_reference_on_random_maps(cfg, seed):
-    rng = np.random.default_rng(200 + seed)
-    h, w = [(64, 64), (40, 90), (96, 48), (24, 60)][seed]
-    root, line, disp = _ridged_maps(rng, h, w, seed % 3 + 1, cfg.get("logits", False))
-    (got, scores), (ref, ref_scores) = _rust_and_reference(root, disp, line, cfg)
-    plain, _ = tplsd.decode(root, disp, line, threshold=0.0, **_options(cfg, ["align_px"]))
-    assert got.shape == ref.shape == plain.shape and len(got) > 20
-    np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0)
-    np.testing.assert_array_max_ulp(scores, ref_scores, maxulp=2)
-    moved = np.abs(got - plain).max(1) > 1e-3
-    assert moved.sum() >= 5, "align should move some segments on maps with ridges"
+    shape = [(64, 64), (40, 90), (96, 48), (24, 60)][seed]
+    (root, line, disp), _, _ = _refinement_equals_reference(cfg, "align_px", np.random.default_rng(200 + seed), shape,
+                                                            seed % 3 + 1)
     if "snap_px" not in cfg:  # aligning keeps each segment's length (before clipping to the image)
         unclipped = dict(_options(cfg), clip=False)
         aligned, _ = tplsd.decode(root, disp, line, threshold=0.0, **unclipped)
@@ -283,8 +283,6 @@ def test_align_turns_a_segment_onto_a_tilted_ridge_and_leaves_a_crossing_one():
     # a ridge across the segment would turn it by 90 degrees: it stays
     across = np.exp(-0.5 * ((xx - 48) / 0.8) ** 2).astype(np.float32)
     assert tplsd.decode(root, disp, across, alpha=0.0, refine={"align_px": 2.0})[0].tolist() == plain.tolist()
-    with pytest.raises(tplsd.InvalidValueError, match="refine.align_px"):
-        tplsd.decode(root, disp, line, refine={"align_px": -1.0})
 
 
 def test_snap_moves_a_segment_sideways_onto_the_ridge():
@@ -350,7 +348,8 @@ def test_extend_grows_a_segment_to_where_its_line_ends_and_not_past_a_corner():
     assert tplsd.decode(root, disp, line, refine={"extend_min_line": 1.0})[0].tolist() == [[30.0, 30.0, 50.0, 30.0]]
 
 
-@pytest.mark.parametrize("name, value", [("snap_px", 2.0), ("extend_min_line", 0.5), ("trim_min_line", 0.5)])
+@pytest.mark.parametrize("name, value", [("align_px", 1.5), ("snap_px", 2.0), ("extend_min_line", 0.5),
+                                         ("trim_min_line", 0.5)])
 def test_line_map_options_need_a_line_map_and_a_valid_value(name, value):
     root = np.zeros((8, 8), np.float32)
     disp = np.zeros((4, 8, 8), np.float32)

@@ -224,20 +224,32 @@ mod tests {
     use crate::decode::{DecodeConfig, Maps, Refine, decode};
     use ndarray::{Array2, Array3};
 
+    /// Root and displacement maps (`h x w`) of one segment: a root of 0.9 at `(row, col)` with
+    /// displacements `d`.
+    fn one_segment(h: usize, w: usize, (row, col): (usize, usize), d: [f32; 4]) -> (Array2<f32>, Array3<f32>) {
+        let mut root = Array2::<f32>::zeros((h, w));
+        root[[row, col]] = 0.9;
+        let mut disp = Array3::<f32>::zeros((4, h, w));
+        for (c, v) in d.into_iter().enumerate() {
+            disp[[c, row, col]] = v;
+        }
+        (root, disp)
+    }
+
+    /// A line map with a ridge along y = 30.6 + 0.05 (x - 48), `sigma` map pixels wide.
+    fn tilted_ridge(h: usize, w: usize, sigma: f32) -> Array2<f32> {
+        Array2::from_shape_fn((h, w), |(y, x)| {
+            let d = (y as f32 - (30.6 + 0.05 * (x as f32 - 48.0))) / sigma;
+            (-0.5 * d * d).exp()
+        })
+    }
+
     #[test]
     fn snap_moves_a_segment_sideways_onto_the_line_maps_ridge() {
         let (h, w) = (64, 96);
-        // A ridge along y = 30.6 + 0.05 (x - 48); the decoded segment runs along y = 31.
-        let line = Array2::from_shape_fn((h, w), |(y, x)| {
-            let d = (y as f32 - (30.6 + 0.05 * (x as f32 - 48.0))) / 1.2;
-            (-0.5 * d * d).exp()
-        });
-        let mut root = Array2::<f32>::zeros((h, w));
-        root[[32, 48]] = 0.9;
-        let mut disp = Array3::<f32>::zeros((4, h, w));
-        for (c, v) in [-30.0, -1.0, 30.0, -1.0].into_iter().enumerate() {
-            disp[[c, 32, 48]] = v;
-        }
+        // The decoded segment runs along y = 31.
+        let line = tilted_ridge(h, w, 1.2);
+        let (root, disp) = one_segment(h, w, (32, 48), [-30.0, -1.0, 30.0, -1.0]);
         let maps = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
         let cfg = |snap_px| DecodeConfig { refine: Refine { snap_px, ..Refine::OFF }, ..DecodeConfig::tplsd() };
         let at = |snap_px: f32| decode(&maps, &cfg(snap_px)).unwrap()[0].to_array();
@@ -254,22 +266,14 @@ mod tests {
     #[test]
     fn align_turns_and_moves_a_segment_onto_the_line_maps_axis() {
         let (h, w) = (64, 96);
-        // A ridge along y = 30.6 + 0.05 (x - 48); the decoded segment runs along y = 31.
-        let line = Array2::from_shape_fn((h, w), |(y, x)| {
-            let d = (y as f32 - (30.6 + 0.05 * (x as f32 - 48.0))) / 0.8;
-            (-0.5 * d * d).exp()
-        });
-        let mut root = Array2::<f32>::zeros((h, w));
-        root[[32, 48]] = 0.9;
-        let mut disp = Array3::<f32>::zeros((4, h, w));
-        for (c, v) in [-20.0, -1.0, 20.0, -1.0].into_iter().enumerate() {
-            disp[[c, 32, 48]] = v;
-        }
+        // The decoded segment runs along y = 31.
+        let line = tilted_ridge(h, w, 0.8);
+        let (root, disp) = one_segment(h, w, (32, 48), [-20.0, -1.0, 20.0, -1.0]);
         let maps = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
-        let at = |align_px: f32| {
-            let cfg = DecodeConfig { alpha: 0.0, refine: Refine { align_px, ..Refine::OFF }, ..DecodeConfig::tplsd() };
-            decode(&maps, &cfg).unwrap()[0].to_array()
-        };
+        // PFM off: the score is the root's alone, also where the line map is 0
+        let cfg =
+            |align_px| DecodeConfig { alpha: 0.0, refine: Refine { align_px, ..Refine::OFF }, ..DecodeConfig::tplsd() };
+        let at = |align_px: f32| decode(&maps, &cfg(align_px)).unwrap()[0].to_array();
         assert_eq!(at(0.0), [28.0, 31.0, 68.0, 31.0]);
         let [x1, y1, x2, y2] = at(2.0);
         // onto the ridge: its slope, through its point at the midpoint's x, the same length
@@ -280,13 +284,11 @@ mod tests {
         // a band with no line in it leaves the segment as it is
         let flat = Array2::<f32>::zeros((h, w));
         let none = Maps::new(root.view(), disp.view(), Some(flat.view())).unwrap();
-        // (PFM off: the score is the root's alone)
-        let cfg = DecodeConfig { alpha: 0.0, refine: Refine { align_px: 2.0, ..Refine::OFF }, ..DecodeConfig::tplsd() };
-        assert_eq!(decode(&none, &cfg).unwrap()[0].to_array(), at(0.0));
+        assert_eq!(decode(&none, &cfg(2.0)).unwrap()[0].to_array(), at(0.0));
         // a line across the segment (over 15 degrees away) does not turn it
         let across = Array2::from_shape_fn((h, w), |(_, x)| (-0.5 * ((x as f32 - 48.0) / 0.8).powi(2)).exp());
         let maps = Maps::new(root.view(), disp.view(), Some(across.view())).unwrap();
-        assert_eq!(decode(&maps, &cfg).unwrap()[0].to_array(), at(0.0));
+        assert_eq!(decode(&maps, &cfg(2.0)).unwrap()[0].to_array(), at(0.0));
     }
 
     #[test]
@@ -303,11 +305,7 @@ mod tests {
             line[[y, 80]] = 1.0;
             line[[y, 81]] = 0.6;
         }
-        let mut root = Array2::<f32>::zeros((h, w));
-        root[[30, 40]] = 0.9;
-        let mut disp = Array3::<f32>::zeros((4, h, w));
-        disp[[0, 30, 40]] = -10.0;
-        disp[[2, 30, 40]] = 10.0;
+        let (root, disp) = one_segment(h, w, (30, 40), [-10.0, 0.0, 10.0, 0.0]);
         let maps = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
         let at = |extend_min_line: f32| {
             let cfg = DecodeConfig { refine: Refine { extend_min_line, ..Refine::OFF }, ..DecodeConfig::tplsd() };
@@ -332,11 +330,7 @@ mod tests {
             }
             line
         };
-        let mut root = Array2::<f32>::zeros((h, w));
-        root[[30, 40]] = 0.9;
-        let mut disp = Array3::<f32>::zeros((4, h, w));
-        disp[[0, 30, 40]] = -30.0;
-        disp[[2, 30, 40]] = 30.0;
+        let (root, disp) = one_segment(h, w, (30, 40), [-30.0, 0.0, 30.0, 0.0]);
         let at = |line: &Array2<f32>, trim_min_line: f32| {
             let maps = Maps::new(root.view(), disp.view(), Some(line.view())).unwrap();
             let cfg = DecodeConfig { refine: Refine { trim_min_line, ..Refine::OFF }, ..DecodeConfig::tplsd() };
