@@ -14,7 +14,7 @@ require("torchvision")
 require("onnx")
 
 from tplsd.train.export import export_onnx  # noqa: E402
-from tplsd.train.losses import displacement_loss, tplsd_loss, weighted_bce  # noqa: E402
+from tplsd.train.losses import direction_loss, displacement_loss, tplsd_loss, weighted_bce  # noqa: E402
 from tplsd.train.models import VARIANTS, count_parameters, create_model  # noqa: E402
 
 
@@ -90,6 +90,30 @@ def test_losses():
     target = torch.zeros(1, 1, 32, 32)
     target[0, 0, 5, 5] = 1
     assert float(weighted_bce(pred, target)) > 3 * float(torch.nn.functional.binary_cross_entropy(pred, target))
+
+
+def test_direction_loss_is_the_sine_of_each_segments_turn():
+    t = tplsd.encode(np.array([[10, 10, 40, 10]], np.float32), (64, 64), (64, 64))
+    disp, mask = torch.from_numpy(t["disp"])[None], torch.from_numpy(t["disp_mask"])[None]
+    assert float(mask.sum()) > 0
+    assert float(direction_loss(disp, disp, mask)) == pytest.approx(0.0, abs=1e-6)
+    # Neither the predicted length nor the order of the ends counts: only the direction.
+    swapped = torch.cat([disp[:, 2:4], disp[:, 0:2]], 1)
+    assert float(direction_loss(swapped * 0.5, disp, mask)) == pytest.approx(0.0, abs=1e-6)
+    # Turning every predicted segment by 10 degrees about its start costs sin(10 degrees).
+    a = np.deg2rad(10.0)
+    v = disp[:, 2:4] - disp[:, 0:2]
+    rot = torch.stack([v[:, 0] * np.cos(a) - v[:, 1] * np.sin(a), v[:, 0] * np.sin(a) + v[:, 1] * np.cos(a)], 1)
+    turned = torch.cat([disp[:, 0:2], disp[:, 0:2] + rot], 1)
+    assert float(direction_loss(turned, disp, mask)) == pytest.approx(np.sin(a), rel=1e-4)
+    # Off the mask nothing counts; in the total it enters with its weight only when asked for.
+    assert float(direction_loss(turned, disp, torch.zeros_like(mask))) == 0.0
+    tg = {k: torch.from_numpy(t[k])[None] for k in ("root", "disp", "disp_mask", "line")}
+    out = {"root": tg["root"][:, None].clamp(1e-4, 1 - 1e-4), "disp": turned,
+           "line": tg["line"][:, None].clamp(1e-4, 1 - 1e-4)}
+    plain, directed = tplsd_loss(out, tg), tplsd_loss(out, tg, w_direction=3.0)
+    assert "direction" not in plain
+    assert float(directed["total"] - plain["total"]) == pytest.approx(3.0 * np.sin(a), rel=1e-4)
 
 
 @pytest.mark.parametrize("name,options", [("tiny", {}), ("lite", {}), ("res34", {}), ("hg", {}), ("mobile", {}),

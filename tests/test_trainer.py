@@ -226,6 +226,17 @@ def test_training_resumes_exactly(tmp_path):
     assert load_config(str(tmp_path / "a" / "config.toml"))["optim"]["epochs"] == 2
 
 
+def test_the_direction_term_is_in_the_logged_loss(tmp_path):
+    train(small(1, "loss.direction=2.5"), tmp_path / "a", progress=False)
+    steps = [json.loads(l) for l in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    steps = [e for e in steps if e["kind"] == "train"]
+    assert steps and all(e["direction"] > 0 for e in steps)
+    assert all(e["total"] == pytest.approx(50 * e["root"] + e["disp"] + 20 * e["line"] + 2.5 * e["direction"], rel=1e-4)
+               for e in steps)
+    with pytest.raises(ValueError, match="loss.direction = -1: expected a weight of 0 or more"):
+        train(small(1, "loss.direction=-1"), tmp_path / "b", progress=False)
+
+
 def test_an_onnx_teacher_teaches_in_training(tmp_path, mlsd_dir):
     """[distill] with an ONNX teacher (M-LSD tiny 512's _maps file, its dense root map by
     root_output): both distillation terms are in the logged loss; a teacher scale other than 1 is

@@ -1,6 +1,7 @@
 """TP-LSD's losses (the paper, section 3.4): weighted binary cross-entropy for the root and line
 maps, smooth L1 for the displacements on the 5x5 windows around the root points only;
-total = 50 * root + 1 * disp + 20 * line (all weights configurable)."""
+total = 50 * root + 1 * disp + 20 * line (all weights configurable). Not in the paper: an optional
+direction term (:func:`direction_loss`, weight ``w_direction``, 0 by default)."""
 
 from __future__ import annotations
 
@@ -30,10 +31,28 @@ def displacement_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tens
     return l.sum() / (mask.sum() * pred.shape[1]).clamp(min=1.0)
 
 
+def direction_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The mean over the masked pixels (weighted by ``mask``) of ``|sin|`` of the angle between the
+    predicted and the target segment (``end - start`` of the displacements ``(B, 4, H, W)``).
+
+    Why: the displacement loss counts an endpoint's error in pixels whatever the segment's length,
+    but a line's angle, which LAP's match tests (under 10 degrees), turns by that error over the
+    length: on a short segment the same error turns it several times more. The sine does not
+    depend on the predicted length or on which end is which; directions shorter than 1e-3 map
+    pixels count as length 1e-3 (a vanishing prediction costs at most what it did)."""
+    if mask.dim() == 3:
+        mask = mask[:, None]
+    vp, vt = pred[:, 2:4] - pred[:, 0:2], target[:, 2:4] - target[:, 0:2]
+    cross = vp[:, 0:1] * vt[:, 1:2] - vp[:, 1:2] * vt[:, 0:1]
+    norms = vp.norm(dim=1, keepdim=True).clamp(min=1e-3) * vt.norm(dim=1, keepdim=True).clamp(min=1e-3)
+    return (cross.abs() / norms * mask).sum() / mask.sum().clamp(min=1.0)
+
+
 def tplsd_loss(out: Dict[str, torch.Tensor], targets: Dict[str, torch.Tensor], w_root: float = 50.0,
-               w_disp: float = 1.0, w_line: float = 20.0) -> Dict[str, torch.Tensor]:
+               w_disp: float = 1.0, w_line: float = 20.0, w_direction: float = 0.0) -> Dict[str, torch.Tensor]:
     """The total loss and its parts. ``targets`` holds ``root``, ``disp``, ``disp_mask`` and
-    ``line`` batched as :func:`tplsd.encode` makes them (``(B, H, W)`` maps, ``(B, 4, H, W)``)."""
+    ``line`` batched as :func:`tplsd.encode` makes them (``(B, H, W)`` maps, ``(B, 4, H, W)``).
+    With ``w_direction > 0`` the parts include ``direction`` (:func:`direction_loss`)."""
     root_t, line_t = targets["root"][:, None], targets["line"][:, None]
     parts = {
         "root": weighted_bce(out["root"], root_t),
@@ -41,6 +60,9 @@ def tplsd_loss(out: Dict[str, torch.Tensor], targets: Dict[str, torch.Tensor], w
         "line": weighted_bce(out["line"], line_t),
     }
     parts["total"] = w_root * parts["root"] + w_disp * parts["disp"] + w_line * parts["line"]
+    if w_direction > 0:
+        parts["direction"] = direction_loss(out["disp"], targets["disp"], targets["disp_mask"])
+        parts["total"] = parts["total"] + w_direction * parts["direction"]
     return parts
 
 

@@ -74,7 +74,8 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
     # weights learn slower)
     "optim": {"lr": 1e-3, "weight_decay": 0.0, "epochs": 400, "milestones": [150, 250, 350], "gamma": 0.1,
               "batch_size": 8, "grad_clip": 0.0, "encoder_lr_scale": 1.0},
-    "loss": {"root": 50.0, "disp": 1.0, "line": 20.0},
+    # direction: weight of losses.direction_loss (each segment's angle; not in the paper), 0 = off
+    "loss": {"root": 50.0, "disp": 1.0, "line": 20.0, "direction": 0.0},
     # teacher: M-LSD tiny's .pth, run beside the student on the same augmented batch resized by
     # scale (models.MlsdTiny.maps), or a tri-point .onnx model with its spec (models.OnnxTeacher,
     # e.g. M-LSD large; scale 1: it reads at its own input size; root_output: a tensor of its graph
@@ -505,6 +506,9 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
     if batches == 0:
         raise ValueError(f"{len(train_set)} training images cannot fill one batch of {bs} on each of {world} process(es)")
     w, dist = cfg["loss"], cfg["distill"]
+    for k in ("root", "disp", "line", "direction"):
+        if not float(w[k]) >= 0:
+            raise ValueError(f"loss.{k} = {w[k]!r}: expected a weight of 0 or more")
     teacher: Optional[Union[MlsdTiny, OnnxTeacher]] = None
     if dist["teacher"]:
         if model.cfg.arch != "mobile":
@@ -544,7 +548,7 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
                 with torch.autocast(device.type, dtype=torch.float16, enabled=amp):
                     o = net(x)
                 o = {k: v.float() for k, v in o.items()}
-                parts = tplsd_loss(o, tg, w["root"], w["disp"], w["line"])
+                parts = tplsd_loss(o, tg, w["root"], w["disp"], w["line"], float(w["direction"]))
                 if teacher is not None:
                     d = distill_batch(teacher, x, o, batch.get("distill"), dist)
                     parts = {**parts, **d, "total": parts["total"] + d["distill"]}
