@@ -38,8 +38,8 @@ def direction_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor)
     Why: the displacement loss counts an endpoint's error in pixels whatever the segment's length,
     but a line's angle, which LAP's match tests (under 10 degrees), turns by that error over the
     length: on a short segment the same error turns it several times more. The sine does not
-    depend on the predicted length or on which end is which; directions shorter than 1e-3 map
-    pixels count as length 1e-3 (a vanishing prediction costs at most what it did)."""
+    depend on the predicted length or on which end is which. Lengths under 1e-3 map pixels count
+    as 1e-3, which keeps the gradient finite."""
     if mask.dim() == 3:
         mask = mask[:, None]
     vp, vt = pred[:, 2:4] - pred[:, 0:2], target[:, 2:4] - target[:, 0:2]
