@@ -235,6 +235,7 @@ def test_the_direction_term_is_in_the_logged_loss(tmp_path):
                for e in steps)
     with pytest.raises(ValueError, match="loss.direction = -1: expected a weight of 0 or more"):
         train(small(1, "loss.direction=-1"), tmp_path / "b", progress=False)
+    assert not (tmp_path / "b").exists()  # refused before anything was written
 
 
 def test_an_onnx_teacher_teaches_in_training(tmp_path, mlsd_dir):

@@ -432,6 +432,9 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
             saved["optim"][key] = cfg["optim"][key]
         saved["run"] = cfg["run"]
         cfg = saved
+    for k, v in cfg["loss"].items():  # before anything is built or written
+        if not float(v) >= 0:
+            raise ValueError(f"loss.{k} = {v!r}: expected a weight of 0 or more")
     run = cfg["run"]
     want = run["device"]
     cuda = torch.cuda.is_available() and want in ("auto", "cuda")
@@ -506,9 +509,6 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
     if batches == 0:
         raise ValueError(f"{len(train_set)} training images cannot fill one batch of {bs} on each of {world} process(es)")
     w, dist = cfg["loss"], cfg["distill"]
-    for k in ("root", "disp", "line", "direction"):
-        if not float(w[k]) >= 0:
-            raise ValueError(f"loss.{k} = {w[k]!r}: expected a weight of 0 or more")
     teacher: Optional[Union[MlsdTiny, OnnxTeacher]] = None
     if dist["teacher"]:
         if model.cfg.arch != "mobile":
@@ -548,7 +548,7 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
                 with torch.autocast(device.type, dtype=torch.float16, enabled=amp):
                     o = net(x)
                 o = {k: v.float() for k, v in o.items()}
-                parts = tplsd_loss(o, tg, w["root"], w["disp"], w["line"], float(w["direction"]))
+                parts = tplsd_loss(o, tg, w["root"], w["disp"], w["line"], w["direction"])
                 if teacher is not None:
                     d = distill_batch(teacher, x, o, batch.get("distill"), dist)
                     parts = {**parts, **d, "total": parts["total"] + d["distill"]}
