@@ -14,7 +14,8 @@ from tplsd.cli import main
 torch = require("torch")
 
 from tplsd.train.data import Augment, LineDataset, MixDataset, SynthDataset, make_sample  # noqa: E402
-from tplsd.train.recipe import load_recipe, split_by_name, stage_config  # noqa: E402
+from tplsd.train.data import hash_subset  # noqa: E402
+from tplsd.train.recipe import blend_stages, load_recipe, split_by_name, stage_config  # noqa: E402
 
 
 @pytest.fixture()
@@ -90,6 +91,25 @@ def test_mixture_draws_by_weight_and_repeats_after_a_resume(tmp_path):
     cfg = load_config(None, ["data.mix=[{ source = \"synth\", distill = \"no\" }]"])
     with pytest.raises(ValueError, match=r"data.mix\[0\].distill = 'no'"):
         _dataset(cfg, "train", 0, 2, "mobile")
+    cfg = load_config(None, ["data.mix=[{ source = \"synth\", subset = 3 }]"])
+    with pytest.raises(ValueError, match=r"data.mix\[0\].subset = 3: .*annotations source"):
+        _dataset(cfg, "train", 0, 2, "mobile")
+
+
+def test_a_subset_is_chosen_by_file_name_alone(tmp_path):
+    recs = [{"filename": f"d/{i}.png", "width": 8, "height": 8, "lines": []} for i in range(50)]
+    ten = hash_subset(recs, 10)
+    assert len(ten) == 10 and hash_subset(list(reversed(recs)), 10) == ten  # not the records' order
+    assert hash_subset(recs, 20)[:10] == ten and ten != recs[:10]  # a larger subset keeps the smaller
+    for r in recs:
+        (tmp_path / "d").mkdir(exist_ok=True)
+        (tmp_path / r["filename"]).write_bytes(b"")  # found, never read here
+    (tmp_path / "gt.json").write_text(json.dumps(recs))
+    ds = LineDataset(tmp_path / "gt.json", tmp_path, input_size=32, subset=10)
+    assert [r["filename"] for r in ds.records] == [r["filename"] for r in ten]
+    assert [p.name for p in ds.paths] == [Path(r["filename"]).name for r in ten]
+    with pytest.raises(ValueError, match="subset = 51, but it has 50 images"):
+        LineDataset(tmp_path / "gt.json", tmp_path, input_size=32, subset=51)
 
 
 def test_a_stage_is_checked_before_it_trains():
@@ -98,8 +118,10 @@ def test_a_stage_is_checked_before_it_trains():
 
     with pytest.raises(ValueError, match="unknown key 'inti'"):
         cfg({"name": "a", "inti": "previous"})
-    with pytest.raises(ValueError, match="the only init is"):
+    with pytest.raises(ValueError, match="init = 'runs/x.pt'; expected \"previous\" or the name of an earlier stage"):
         cfg({"name": "a"}, {"name": "b", "init": "runs/x.pt"})  # a file is model.init's
+    with pytest.raises(ValueError, match="init = 'c'"):  # a stage after it
+        stage_config({"stage": [{"name": "a"}, {"name": "b", "init": "c"}, {"name": "c"}]}, 1, Path("o"))
     with pytest.raises(ValueError, match="no previous stage"):
         cfg({"name": "a", "init": "previous"})
     with pytest.raises(ValueError, match="unknown setting 'optim.epoch'"):
@@ -108,6 +130,55 @@ def test_a_stage_is_checked_before_it_trains():
                  {"name": "b", "init": "previous", "config": {"optim": {"epochs": 3}}})
     assert second["optim"]["lr"] == 0.5 and second["optim"]["epochs"] == 3
     assert second["model"]["init"] == str(Path("o") / "a" / "last.pt") and second["model"]["encoder_init"] == ""
+    # a stage may start from any earlier one by name, and inherits that one's config
+    a = {"name": "a", "config": {"optim": {"lr": 0.5}}}
+    b = {"name": "b", "init": "previous", "config": {"optim": {"lr": 0.1, "epochs": 3}}}
+    third = cfg(a, b, {"name": "c", "init": "a"})
+    assert third["model"]["init"] == str(Path("o") / "a" / "last.pt") and third["optim"]["lr"] == 0.5
+    assert third["optim"]["epochs"] == cfg(a)["optim"]["epochs"]
+    # a blend stage: the first part's config; its parts are earlier stages whose weights sum to 1
+    assert cfg(a, b, {"name": "m", "blend": {"b": 0.5, "a": 0.5}}) == cfg(a, b)
+    for blend, msg in (({"a": 0.5, "b": 0.6}, "sum to 1.1, not 1"), ({"a": 1.0}, "two or more"),
+                       ({"a": 0.5, "z": 0.5}, "blend = 'z'"), ({"a": 0.5, "b": "half"}, "blend.b = 'half'")):
+        with pytest.raises(ValueError, match=msg):
+            cfg(a, b, {"name": "m", "blend": blend})
+    with pytest.raises(ValueError, match="a name and a blend only"):
+        cfg(a, b, {"name": "m", "blend": {"a": 0.5, "b": 0.5}, "config": {"optim": {"lr": 1.0}}})
+
+
+def test_a_blend_stage_is_the_weighted_sum_of_its_parts(tmp_path):
+    def ckpt(name, scale, step, frozen=("bn",), extra=None):
+        model = {"w": torch.full((2, 3), scale), "bn.running_mean": torch.ones(3), "n": torch.tensor(step)}
+        model.update(extra or {})
+        (tmp_path / name).mkdir(exist_ok=True)
+        torch.save({"config": {"model": {"name": name}}, "model": model, "epoch": 2, "batch": 0, "step": step,
+                    "frozen_bn": list(frozen)}, tmp_path / name / "last.pt")
+
+    recipe = {"stage": [{"name": "a"}, {"name": "b"}, {"name": "m", "blend": {"a": 0.25, "b": 0.75}}]}
+    ckpt("a", 1.0, 5)
+    ckpt("b", 3.0, 7)
+    out = torch.load(blend_stages(recipe, 2, tmp_path), weights_only=False)
+    assert torch.equal(out["model"]["w"], torch.full((2, 3), 2.5))
+    assert torch.equal(out["model"]["bn.running_mean"], torch.ones(3))  # the frozen statistics, unchanged
+    assert out["model"]["n"] == 5 and out["config"] == {"model": {"name": "a"}}  # the first part's
+    assert out["frozen_bn"] == ["bn"] and out["epoch"] == 2 and out["batch"] == 0
+    # made again only when a part changed
+    stamp = (tmp_path / "m" / "last.pt").stat().st_mtime_ns
+    blend_stages(recipe, 2, tmp_path)
+    assert (tmp_path / "m" / "last.pt").stat().st_mtime_ns == stamp
+    ckpt("b", 5.0, 9)
+    out = torch.load(blend_stages(recipe, 2, tmp_path), weights_only=False)
+    assert torch.equal(out["model"]["w"], torch.full((2, 3), 4.0))
+    # a weight of 1 and a weight of 0 give a part back exactly
+    one = {"stage": recipe["stage"][:2] + [{"name": "m1", "blend": {"a": 1.0, "b": 0.0}}]}
+    assert torch.equal(torch.load(blend_stages(one, 2, tmp_path), weights_only=False)["model"]["w"],
+                       torch.full((2, 3), 1.0))
+    ckpt("b", 3.0, 7, frozen=())
+    with pytest.raises(ValueError, match="froze different batch norms"):
+        blend_stages(recipe, 2, tmp_path)
+    ckpt("b", 3.0, 7, extra={"head": torch.zeros(1)})
+    with pytest.raises(ValueError, match="not the same network"):
+        blend_stages(recipe, 2, tmp_path)
 
 
 def _toy_recipe(tmp_path, photos, shared):
@@ -160,6 +231,10 @@ batch_size = 2
 [stage.config.run]
 log_every = 1
 
+[[stage]]
+name = "mean"
+blend = {{ first = 0.5, second = 0.5 }}
+
 [export]
 family = "toy"
 [export.decode.refine]
@@ -183,6 +258,14 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     # ... and the same command finishes it, the second stage and the export
     assert main(base) == 0
     assert (out / "first" / "done").exists() and (out / "second" / "done").exists()
+    # the exported model is the blend of the two stages: the mean of their weights
+    first, second, mean = (torch.load(out / s / "last.pt", map_location="cpu", weights_only=False)["model"]
+                           for s in ("first", "second", "mean"))
+    floats = [k for k, v in mean.items() if v.is_floating_point()]
+    assert any(not torch.equal(first[k], second[k]) for k in floats)
+    for k in floats:
+        torch.testing.assert_close(mean[k], (first[k] + second[k]) / 2, rtol=0, atol=1e-6)
+    assert json.loads((out / "export.json").read_text())["output"] == str(out / "model.onnx")
     ckpt = torch.load(out / "first" / "last.pt", map_location="cpu", weights_only=False)
     assert ckpt["step"] == 4 and ckpt["epoch"] == 2  # 8 samples / 4 per batch x 2 epochs, the first step kept
     # encoder_init loaded M-LSD's decoder too, and froze its batch norms with the encoder's
@@ -221,7 +304,7 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     # each stage is a full config (the toy recipe above covers a stage started from the previous one)
     cfgs = [stage_config(r, k, Path("o")) for k in range(len(r["stage"]))]
     pth = str(Path(shared) / "models" / "mlsd" / "mlsd_tiny_512_fp32.pth")
-    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd"] * 5
+    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd"] * 8
     assert cfgs[0]["model"]["encoder_init"] == pth and not cfgs[0]["distill"]["teacher"]
     # the second starts from the first (not from M-LSD's weights again), is taught by M-LSD tiny and
     # keeps the first's data and augmentation
@@ -242,6 +325,18 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     assert {k: v for k, v in cfgs[4]["model"].items() if k != "init"} == \
         {k: v for k, v in cfgs[3]["model"].items() if k != "init"}
     assert (cfgs[4]["optim"]["lr"], cfgs[4]["optim"]["epochs"]) == (1e-4, 3)
+    # the sixth and seventh both start from the fifth, on the same 1,200 photos: one at the inference framing (no zoom,
+    # whole inputs), one with the angle loss; the eighth is their mean
+    framing, direction = cfgs[5], cfgs[6]
+    for c in (framing, direction):
+        assert c["model"]["init"] == str(Path("o") / "polish" / "last.pt")
+        assert c["data"]["mix"][0] == {**cfgs[4]["data"]["mix"][0], "subset": 1200}
+        assert c["data"]["mix"][1:] == cfgs[4]["data"]["mix"][1:] and c["distill"] == cfgs[4]["distill"]
+        assert (c["optim"]["lr"], c["optim"]["epochs"], c["optim"]["milestones"]) == (1e-4, 2, [1])
+    assert framing["augment"] == {**cfgs[4]["augment"], "scale": [1.0, 1.0], "crop": 0}
+    assert framing["loss"] == cfgs[4]["loss"] and direction["loss"] == {**cfgs[4]["loss"], "direction": 4.0}
+    assert direction["augment"] == cfgs[4]["augment"]
+    assert r["stage"][7]["blend"] == {"framing": 0.5, "direction": 0.5} and cfgs[7] == framing
     assert r["export"]["input_size"] == 352
-    assert len({c["run"]["seed"] for c in cfgs}) == 5  # each stage draws its own samples
+    assert len({c["run"]["seed"] for c in cfgs[:7]}) == 7  # each trained stage draws its own samples
     assert main(["train", "--recipe", "default", "--config", "tiny"]) == 2

@@ -229,14 +229,19 @@ class LineDataset(_Samples):
     :func:`tplsd.io.load_ground_truth` reads). Images are looked up in ``images`` (default: the
     folder ``images`` beside the JSON file, else the JSON file's folder; for YorkUrban, beside each
     ``.mat``). Lines are scaled from the annotation's ``width``/``height`` to the image read.
-    ``map_stride``, ``targets`` and ``spec`` as in :class:`SynthDataset`."""
+    ``map_stride``, ``targets`` and ``spec`` as in :class:`SynthDataset`. ``subset``: keep only that
+    many images, chosen by :func:`hash_subset` (0: all)."""
 
     def __init__(self, annotations: os.PathLike, images: Optional[os.PathLike] = None, input_size: int = 320, *,
                  augment: Optional[Augment] = None, seed: int = 0, map_stride: int = 1,
-                 targets: Optional[Dict[str, float]] = None, spec: str = "tplsd"):
+                 targets: Optional[Dict[str, float]] = None, spec: str = "tplsd", subset: int = 0):
         self.spec = spec
         path = Path(annotations)
         self.records = load_ground_truth(path)
+        if subset:
+            if subset > len(self.records):
+                raise ValueError(f"{path}: subset = {subset}, but it has {len(self.records)} images")
+            self.records = hash_subset(self.records, subset)
         if images is not None:
             self.roots = [Path(images)]
         elif path.is_dir():
@@ -289,6 +294,14 @@ class LineDataset(_Samples):
         """Sample ``i``, augmented with the random stream of ``key``."""
         image, lines, _ = self.raw(i)
         return self.sample(image, lines, np.random.default_rng(key))
+
+
+def hash_subset(records: List[Dict], n: int) -> List[Dict]:
+    """``n`` of ``records``, the first in the order of a hash of their file names (``sha1("subset" +
+    filename)``): the same images whatever the records' order, and a larger ``n`` keeps the smaller's."""
+    import hashlib
+
+    return sorted(records, key=lambda r: hashlib.sha1(("subset" + r["filename"]).encode()).digest())[:n]
 
 
 class MixDataset(torch.utils.data.Dataset):

@@ -10,8 +10,11 @@
 2. ``[[stage]]``: each stage is a ``tplsd train`` config (the tables of :data:`trainer.DEFAULTS`)
    trained into ``OUT/<name>``, resumed from ``OUT/<name>/last.pt`` when it exists; a stage whose
    checkpoint has reached its ``optim.epochs`` is done (raise them to train it on; a resume may
-   change ``optim.epochs`` and ``optim.milestones``). A stage with ``init = "previous"`` starts
-   from the previous stage's last weights and inherits its config: it states what differs.
+   change ``optim.epochs`` and ``optim.milestones``). A stage with ``init = "previous"`` (or
+   ``init = "NAME"``, an earlier stage) starts from that stage's last weights and inherits its
+   config: it states what differs. A stage with ``blend = {NAME = WEIGHT, ...}`` trains nothing:
+   its weights are the weighted sum of those earlier stages' last weights (the weights sum to 1;
+   :func:`blend_stages`), for example the mean of two runs from the same start.
 3. ``[export]``: the last stage's ``last.pt`` exported to ``OUT/model.onnx`` (or ``--export
    PATH``) with the decoding settings of ``[export.decode]`` and, with ``calibrate = true``, the
    threshold at the best sF10 on the validation split.
@@ -108,23 +111,95 @@ def stage_config(recipe: Dict[str, Any], k: int, out: Path) -> Dict[str, Any]:
     from .trainer import DEFAULTS, _merge
 
     st = recipe["stage"][k]
-    unknown = sorted(set(st) - {"name", "init", "config"})
+    unknown = sorted(set(st) - {"name", "init", "config", "blend"})
     if unknown or "name" not in st:
         raise ValueError(f"recipe stage {st.get('name', k + 1)!r}: a stage has a name, an optional init "
-                         f"and a config" + (f"; unknown key {unknown[0]!r}" if unknown else ""))
-    if st.get("init", "previous") != "previous":
-        raise ValueError(f"recipe stage {st['name']!r}: init = {st['init']!r}; the only init is \"previous\" "
-                         "(set model.init in its config to start from a file)")
+                         f"and a config, or a blend" + (f"; unknown key {unknown[0]!r}" if unknown else ""))
+    if "blend" in st:
+        parts = _blend_parts(recipe, k)
+        return stage_config(recipe, parts[0][0], out)  # the model (and export settings) of its first part
     if "init" in st:
-        if k == 0:
-            raise ValueError("the first recipe stage has no previous stage to start from")
-        cfg = stage_config(recipe, k - 1, out)
-        cfg["model"].update(init=str(out / recipe["stage"][k - 1]["name"] / "last.pt"), encoder_init="",
+        j = _earlier(recipe, k, st["init"], "init")
+        cfg = stage_config(recipe, j, out)
+        cfg["model"].update(init=str(out / recipe["stage"][j]["name"] / "last.pt"), encoder_init="",
                             freeze_encoder_bn=False)  # the checkpoint lists the batch norms kept frozen
     else:
         cfg = copy.deepcopy(DEFAULTS)
     _merge(cfg, st.get("config", {}), f"recipe stage {st['name']!r}")
     return cfg
+
+
+def _earlier(recipe: Dict[str, Any], k: int, name: Any, key: str) -> int:
+    """The index of the stage before stage ``k`` that ``name`` ("previous" or a stage name) means."""
+    stages = recipe["stage"]
+    if name == "previous":
+        if k == 0:
+            raise ValueError("the first recipe stage has no previous stage to start from")
+        return k - 1
+    names = [s.get("name") for s in stages[:k]]
+    if name not in names:
+        raise ValueError(f"recipe stage {stages[k]['name']!r}: {key} = {name!r}; expected \"previous\" or the "
+                         f"name of an earlier stage ({', '.join(map(repr, names)) or 'none'}); set model.init "
+                         "in its config to start from a file")
+    return names.index(name)
+
+
+def _blend_parts(recipe: Dict[str, Any], k: int):
+    """[(stage index, weight)] of blend stage ``k``, checked: earlier stages, weights summing to 1."""
+    st = recipe["stage"][k]
+    blend = st["blend"]
+    if set(st) - {"name", "blend"}:
+        raise ValueError(f"recipe stage {st['name']!r}: a blend stage has a name and a blend only")
+    if not isinstance(blend, dict) or len(blend) < 2:
+        raise ValueError(f"recipe stage {st['name']!r}: blend = {blend!r}; expected {{STAGE = WEIGHT, ...}} "
+                         "naming two or more earlier stages")
+    parts = []
+    for name, w in blend.items():
+        if isinstance(w, bool) or not isinstance(w, (int, float)):
+            raise ValueError(f"recipe stage {st['name']!r}: blend.{name} = {w!r}; expected a number")
+        parts.append((_earlier(recipe, k, name, "blend"), float(w)))
+    if abs(sum(w for _, w in parts) - 1.0) > 1e-6:
+        raise ValueError(f"recipe stage {st['name']!r}: the blend weights sum to {sum(w for _, w in parts):g}, not 1")
+    return parts
+
+
+def blend_stages(recipe: Dict[str, Any], k: int, out: Path) -> Path:
+    """Blend stage ``k``: ``OUT/<name>/last.pt`` holding ``sum(weight * weights of stage)`` over its
+    parts' ``last.pt``, a finished checkpoint with the first part's config. Blending runs from the
+    same start (a model soup) keeps much of each run's gain; the parts must share their network and
+    their frozen batch norms. Returns the path (rewritten only when a part's checkpoint changed)."""
+    import torch
+
+    from .trainer import _save, read_checkpoint
+
+    st = recipe["stage"][k]
+    parts = _blend_parts(recipe, k)
+    paths = [out / recipe["stage"][j]["name"] / "last.pt" for j, _ in parts]
+    ckpts = [read_checkpoint(p) for p in paths]
+    made_from = {str(p): [w, c.get("step", 0)] for p, (_, w), c in zip(paths, parts, ckpts)}
+    last = out / st["name"] / "last.pt"
+    if last.exists() and read_checkpoint(last).get("blend") == made_from:
+        return last
+    first = ckpts[0]
+    for p, c in zip(paths[1:], ckpts[1:]):
+        if c["model"].keys() != first["model"].keys() or any(
+                c["model"][n].shape != v.shape for n, v in first["model"].items()):
+            raise ValueError(f"recipe stage {st['name']!r}: {p} and {paths[0]} are not the same network")
+        if sorted(c.get("frozen_bn", [])) != sorted(first.get("frozen_bn", [])):
+            raise ValueError(f"recipe stage {st['name']!r}: {p} and {paths[0]} froze different batch norms")
+    model = {}
+    for n, v in first["model"].items():
+        if v.is_floating_point():  # in float64, so that a blend with a weight 1 gives its part back exactly
+            total = v.new_zeros(v.shape, dtype=torch.float64)
+            for (_, w), c in zip(parts, ckpts):
+                total += w * c["model"][n].double()
+            model[n] = total.to(v.dtype)
+        else:  # batch-norm step counters
+            model[n] = v
+    last.parent.mkdir(parents=True, exist_ok=True)
+    _save(last, {"config": first["config"], "model": model, "epoch": first["epoch"], "batch": 0,
+                 "step": first.get("step", 0), "frozen_bn": first.get("frozen_bn", []), "blend": made_from})
+    return last
 
 
 def run(name_or_path: str, shared: str, out: Optional[str] = None, export: Optional[str] = None,
@@ -142,6 +217,10 @@ def run(name_or_path: str, shared: str, out: Optional[str] = None, export: Optio
         run_label(recipe, out_dir, progress)
     extra = load_config(None, overrides)  # --set: applies to every stage (run.*, say)
     for k, st in enumerate(recipe["stage"]):
+        if "blend" in st:
+            blend_stages(recipe, k, out_dir)
+            (out_dir / st["name"] / "done").write_text("")
+            continue
         cfg = stage_config(recipe, k, out_dir)
         for item in overrides:
             section, _, key = item.partition("=")[0].partition(".")

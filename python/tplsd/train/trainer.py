@@ -64,7 +64,8 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
         "val_seed": 1_000_000_000,
         # A mixture instead of `train`: a list of {source = "synth" or annotations, images = folder,
         # weight = sampling weight, augment = {...} overriding [augment] for that source, distill =
-        # false to keep [distill]'s teacher off that source's samples}; mix_length samples per epoch
+        # false to keep [distill]'s teacher off that source's samples, subset = N to keep N of its
+        # images chosen by a hash of their names (data.hash_subset)}; mix_length samples per epoch
         "mix": [],
         "mix_length": 2000,
     },
@@ -291,18 +292,24 @@ def _dataset(cfg, which: str, seed: int, stride: int, spec: str = "tplsd"):
         weights: List[float] = []
         taught: List[bool] = []
         for k, m in enumerate(d["mix"]):
-            if not isinstance(m, dict) or "source" not in m or set(m) - {"source", "images", "weight", "augment", "distill"}:
+            if not isinstance(m, dict) or "source" not in m or \
+                    set(m) - {"source", "images", "weight", "augment", "distill", "subset"}:
                 raise ValueError(f"data.mix[{k}] = {m!r}: expected {{source = ..., images = ..., weight = ..., "
-                                 "augment = {...}, distill = true or false}")
+                                 "augment = {...}, distill = true or false, subset = N}")
             if not isinstance(m.get("distill", True), bool):
                 raise ValueError(f"data.mix[{k}].distill = {m['distill']!r}: expected true or false")
+            subset = m.get("subset", 0)
+            if isinstance(subset, bool) or not isinstance(subset, int) or subset < 0 or \
+                    (subset and m["source"] == "synth"):
+                raise ValueError(f"data.mix[{k}].subset = {subset!r}: expected a number of images (0: all) "
+                                 "of an annotations source")
             mix_aug = _augment(cfg, m.get("augment"))
             if m["source"] == "synth":
                 sources.append(SynthDataset(int(d["mix_length"]), size, seed=seed, render_size=render, augment=mix_aug,
                                             map_stride=stride, targets=t, split_t_junctions=split, spec=spec))
             else:
                 sources.append(LineDataset(m["source"], m.get("images") or None, size, augment=mix_aug, seed=seed,
-                                           map_stride=stride, targets=t, spec=spec))
+                                           map_stride=stride, targets=t, spec=spec, subset=subset))
             weights.append(float(m.get("weight", 1.0)))
             taught.append(m.get("distill", True))
         return MixDataset(sources, weights, int(d["mix_length"]), seed=seed, distill=taught)
