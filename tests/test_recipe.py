@@ -110,6 +110,14 @@ def test_a_subset_is_chosen_by_file_name_alone(tmp_path):
     assert [p.name for p in ds.paths] == [Path(r["filename"]).name for r in ten]
     with pytest.raises(ValueError, match="subset = 51, but it has 50 images"):
         LineDataset(tmp_path / "gt.json", tmp_path, input_size=32, subset=51)
+    # data.mix passes it on
+    from tplsd.train.trainer import _dataset, load_config
+
+    gt = str(tmp_path / "gt.json").replace("\\", "/")
+    cfg = load_config(None, ["model.input_size=32", f'data.mix=[{{ source = "{gt}", images = "{tmp_path.as_posix()}", '
+                             'subset = 10 }, { source = "synth" }]'])
+    mix = _dataset(cfg, "train", 0, 2, "mobile")
+    assert mix.sources[0].records == ds.records and len(mix.sources) == 2
 
 
 def test_a_stage_is_checked_before_it_trains():
