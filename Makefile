@@ -73,9 +73,9 @@ bench:
 
 # Remake the shipped default model (MODEL_CARD.md) from ../shared: teacher labels, seven training
 # stages, a blend of two of them and the export, all in python/tplsd/train/recipes/default.toml; run it
-# again to resume. About 7 hours on 2 CPU cores (25 minutes of them labelling). It writes runs/default/model.onnx; copy it to
-# python/tplsd/models/default.onnx to ship it. The MALLOC_ settings keep glibc from returning and
-# re-faulting the large buffers of every step.
+# again to resume. About 7 hours on 2 CPU cores (25 minutes of them labelling). It writes
+# runs/default/model.onnx; copy it to python/tplsd/models/default.onnx to ship it. The MALLOC_ settings
+# keep glibc from returning and re-faulting the large buffers of every step.
 MALLOC := MALLOC_TRIM_THRESHOLD_=68719476736 MALLOC_TOP_PAD_=1073741824
 default-model:
 	$(MALLOC) tplsd train --recipe default --shared $(SHARED) --out runs/default

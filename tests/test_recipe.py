@@ -13,8 +13,7 @@ from tplsd.cli import main
 
 torch = require("torch")
 
-from tplsd.train.data import Augment, LineDataset, MixDataset, SynthDataset, make_sample  # noqa: E402
-from tplsd.train.data import hash_subset  # noqa: E402
+from tplsd.train.data import Augment, LineDataset, MixDataset, SynthDataset, hash_subset, make_sample  # noqa: E402
 from tplsd.train.recipe import blend_stages, load_recipe, split_by_name, stage_config  # noqa: E402
 
 
@@ -101,8 +100,8 @@ def test_a_subset_is_chosen_by_file_name_alone(tmp_path):
     ten = hash_subset(recs, 10)
     assert len(ten) == 10 and hash_subset(list(reversed(recs)), 10) == ten  # not the records' order
     assert hash_subset(recs, 20)[:10] == ten and ten != recs[:10]  # a larger subset keeps the smaller
+    (tmp_path / "d").mkdir()
     for r in recs:
-        (tmp_path / "d").mkdir(exist_ok=True)
         (tmp_path / r["filename"]).write_bytes(b"")  # found, never read here
     (tmp_path / "gt.json").write_text(json.dumps(recs))
     ds = LineDataset(tmp_path / "gt.json", tmp_path, input_size=32, subset=10)
@@ -113,9 +112,8 @@ def test_a_subset_is_chosen_by_file_name_alone(tmp_path):
     # data.mix passes it on
     from tplsd.train.trainer import _dataset, load_config
 
-    gt = str(tmp_path / "gt.json").replace("\\", "/")
-    cfg = load_config(None, ["model.input_size=32", f'data.mix=[{{ source = "{gt}", images = "{tmp_path.as_posix()}", '
-                             'subset = 10 }, { source = "synth" }]'])
+    cfg = load_config(None, ["model.input_size=32", f'data.mix=[{{ source = "{(tmp_path / "gt.json").as_posix()}", '
+                             f'images = "{tmp_path.as_posix()}", subset = 10 }}, {{ source = "synth" }}]'])
     mix = _dataset(cfg, "train", 0, 2, "mobile")
     assert mix.sources[0].records == ds.records and len(mix.sources) == 2
 

@@ -105,9 +105,10 @@ def run_label(recipe: Dict[str, Any], out: Path, progress: bool = True) -> None:
 
 def stage_config(recipe: Dict[str, Any], k: int, out: Path) -> Dict[str, Any]:
     """The full training config of stage ``k``: the defaults and its ``config``; for a stage with
-    ``init = "previous"``, the previous stage's full config and its ``config`` on top, so that it
-    states only what differs (a ``data.mix`` list is replaced whole). Such a stage starts from the
-    previous stage's weights, so what ``model.encoder_init`` loaded is not loaded again."""
+    ``init = "previous"`` (or an earlier stage's name), that stage's full config and its ``config``
+    on top, so that it states only what differs (a ``data.mix`` list is replaced whole). Such a
+    stage starts from that stage's weights, so what ``model.encoder_init`` loaded is not loaded
+    again. A blend stage has its first part's config."""
     from .trainer import DEFAULTS, _merge
 
     st = recipe["stage"][k]
