@@ -19,8 +19,8 @@ DECODING = {"length_scale": 0.0, "dedupe": 0.0,
             "refine": {"align_px": 1.5, "snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
                        "merge_weight": pytest.approx(0.2)}}
 # The previous default model on the 49 images, measured in the same run as this one (MODEL_CARD.md): this model is
-# ahead on sAP10 and LAP (44.05 / 45.45) and level on FH (0.75292 both), so FH is held to not falling behind.
-PREVIOUS = {"sAP10": 43.904, "LAP": 45.074, "FH": 0.75292}
+# ahead of it on all three (44.44 / 46.30 / 0.7556).
+PREVIOUS = {"sAP10": 44.045, "LAP": 45.446, "FH": 0.75292}
 
 
 def test_default_model_is_packaged_and_small():
@@ -32,7 +32,7 @@ def test_default_model_is_packaged_and_small():
     d = det.spec["decode"]
     assert {k: d[k] for k in DECODING} == DECODING  # MODEL_CARD.md, "Decoding"
     assert d["alpha"] == 0.0 and d["nms_kernel"] == 3  # chosen on the validation split
-    assert d["threshold"] == pytest.approx(0.916, abs=1e-3)  # the best sF10 on the validation split
+    assert d["threshold"] == pytest.approx(0.925, abs=1e-3)  # the best sF10 on the validation split
     assert sorted(q.name for q in p.parent.iterdir()) == ["default.onnx"]  # self-contained, nothing stale beside it
 
 
@@ -46,7 +46,7 @@ def test_detect_without_a_model_uses_the_default():
     full = tplsd.detect(EXAMPLES / "room.png", threshold=0.01)
     rep = M.evaluate([{"filename": "room.png", "lines": full.lines, "scores": full.scores}], example_gt(),
                      metrics=("sap",))
-    assert rep["sAP10"] > 58, rep["sAP10"]  # 62.5 when the model was made (the previous one: 61.5)
+    assert rep["sAP10"] > 58, rep["sAP10"]  # 62.1 when the model was made (the previous one: 62.5)
 
 
 def test_cli_detect_without_model(tmp_path, capsys):
@@ -60,8 +60,8 @@ def test_cli_detect_without_model(tmp_path, capsys):
 def test_default_model_beats_lsd_and_the_previous_default_on_real_images(shared):
     """The 49 real Wireframe images (never seen in training), run and evaluated as
     tools/compare_models.py does: the default model must beat OpenCV's LSD on sAP10, LAP and FH
-    (run beside it), the previous default model (its measured numbers) on sAP10 and LAP, not fall
-    behind it on FH, and stay near its own measured level (MODEL_CARD.md)."""
+    (run beside it) and the previous default model (its measured numbers) on all three, and stay near
+    its own measured level (MODEL_CARD.md)."""
     import importlib.util
 
     import numpy as np
@@ -83,8 +83,8 @@ def test_default_model_beats_lsd_and_the_previous_default_on_real_images(shared)
         r = M.evaluate(preds, gt, fh_thresholds=cm.FH_THRESHOLDS)
         rep[name] = {k: r[k] for k in ("sAP10", "LAP", "FH")}
     assert all(rep["ours"][k] > rep["lsd"][k] for k in ("sAP10", "LAP", "FH")), rep
-    assert all(rep["ours"][k] > PREVIOUS[k] for k in ("sAP10", "LAP")) and rep["ours"]["FH"] > PREVIOUS["FH"] - 5e-4, rep
-    band = {"sAP10": 43.8, "LAP": 45.2, "FH": 0.751}  # measured: 44.05 / 45.45 / 0.753 (MODEL_CARD.md)
+    assert all(rep["ours"][k] > PREVIOUS[k] for k in ("sAP10", "LAP", "FH")), rep
+    band = {"sAP10": 44.2, "LAP": 46.0, "FH": 0.754}  # measured: 44.44 / 46.30 / 0.7556 (MODEL_CARD.md)
     assert all(rep["ours"][k] > band[k] for k in ("sAP10", "LAP", "FH")), rep
 
 

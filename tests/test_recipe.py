@@ -310,7 +310,7 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     # each stage is a full config (the toy recipe above covers a stage started from the previous one)
     cfgs = [stage_config(r, k, Path("o")) for k in range(len(r["stage"]))]
     pth = str(Path(shared) / "models" / "mlsd" / "mlsd_tiny_512_fp32.pth")
-    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd"] * 8
+    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd"] * 9
     assert cfgs[0]["model"]["encoder_init"] == pth and not cfgs[0]["distill"]["teacher"]
     # the second starts from the first (not from M-LSD's weights again), is taught by M-LSD tiny and
     # keeps the first's data and augmentation
@@ -343,6 +343,13 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     assert framing["loss"] == cfgs[4]["loss"] and direction["loss"] == {**cfgs[4]["loss"], "direction": 4.0}
     assert direction["augment"] == cfgs[4]["augment"]
     assert r["stage"][7]["blend"] == {"framing": 0.5, "direction": 0.5} and cfgs[7] == framing
+    # the ninth starts from that mean with both changes (framing's config and the angle loss) on all the training photos
+    last = cfgs[8]
+    assert last["model"]["init"] == str(Path("o") / "blend" / "last.pt")
+    assert last["data"]["mix"] == cfgs[4]["data"]["mix"] and last["augment"] == framing["augment"]
+    assert last["loss"] == direction["loss"] and last["distill"] == framing["distill"]
+    assert (last["optim"]["lr"], last["optim"]["epochs"], last["optim"]["milestones"]) == (1e-4, 2, [1])
     assert r["export"]["input_size"] == 352
-    assert len({c["run"]["seed"] for c in cfgs[:7]}) == 7  # each trained stage draws its own samples
+    trained = [c for k, c in enumerate(cfgs) if "blend" not in r["stage"][k]]
+    assert len({c["run"]["seed"] for c in trained}) == len(trained) == 8  # each trained stage draws its own samples
     assert main(["train", "--recipe", "default", "--config", "tiny"]) == 2
