@@ -72,8 +72,9 @@ bench:
 	$(PYTHON) benches/bench_metrics.py
 
 # Remake the shipped default model (MODEL_CARD.md) from ../shared: teacher labels, seven training
-# stages, a blend of two of them and the export, all in python/tplsd/train/recipes/default.toml; run it
-# again to resume. About 7 hours on 2 CPU cores (25 minutes of them labelling). It writes
+# stages, a blend of two of them, one more stage from the blend and the export, all in
+# python/tplsd/train/recipes/default.toml; run it again to resume. About 7.5 hours on 2 CPU cores (25
+# minutes of them labelling). It writes
 # runs/default/model.onnx; copy it to python/tplsd/models/default.onnx to ship it. The MALLOC_ settings
 # keep glibc from returning and re-faulting the large buffers of every step. Where Linux's transparent
 # huge pages are `madvise` (/sys/kernel/mm/transparent_hugepage/enabled), the buffers are still faulted
