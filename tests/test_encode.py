@@ -47,6 +47,30 @@ def test_encode_rejects_bad_input():
     assert len(tplsd.encode(np.zeros((0, 4)), (10, 10), (10, 10))["segments"]) == 0
 
 
+def test_scores_set_the_root_peaks_which_decode_as_the_scores():
+    rng = np.random.default_rng(7)
+    w, h, ms = 640, 480, (120, 160)
+    lines = scene(rng, n=30)
+    scores = rng.uniform(0.25, 1.0, len(lines)).astype(np.float32)
+    t = tplsd.encode(lines, (w, h), ms, scores=scores, score_full=0.8)
+    got, got_scores = tplsd.decode(t["root"], t["disp"], t["line"], threshold=0.1, alpha=0.0,
+                                   scale=(w / ms[1], h / ms[0]), clip=False)
+    assert len(got) == len(lines)
+    np.testing.assert_allclose(np.sort(got_scores), np.sort(np.minimum(scores / 0.8, 1.0)), rtol=1e-6)
+    # the same lines and displacements as without scores; scores are ignored when score_full is 0
+    plain = tplsd.encode(lines, (w, h), ms)
+    np.testing.assert_array_equal(t["segments"], plain["segments"])
+    np.testing.assert_array_equal(t["line"], plain["line"])
+    off = tplsd.encode(lines, (w, h), ms, scores=scores)
+    np.testing.assert_array_equal(off["root"], plain["root"])
+    with pytest.raises(tplsd.ShapeError, match="29 scores for 30 lines"):
+        tplsd.encode(lines, (w, h), ms, scores=scores[:-1], score_full=0.8)
+    with pytest.raises(tplsd.InvalidValueError, match="score 0 is 1.5"):
+        tplsd.encode(lines, (w, h), ms, scores=np.r_[1.5, scores[1:]], score_full=0.8)
+    with pytest.raises(tplsd.InvalidValueError):
+        tplsd.encode(lines, (w, h), ms, scores=scores, score_full=-1.0)
+
+
 def test_along_targets_let_any_root_on_the_segment_decode_it_and_dedupe_keeps_one():
     """With along_radius, every pixel near a segment points at both of its endpoints; decoding a
     root map that peaks anywhere along it gives the segment once when dedupe is on."""

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import tplsd
 from conftest import require
 from tplsd.cli import main
 
@@ -43,7 +44,15 @@ def test_label_is_deterministic_and_skips_unreadable_files_by_name(photos, mlsd_
     # the labels are ground truth that the trainer and the evaluator read
     ds = LineDataset(tmp_path / "one.json", photos, input_size=64, map_stride=2, spec="mobile")
     assert ds[0]["root"].shape == (32, 32)
-    assert main(["eval", "--gt", str(tmp_path / "one.json"), "--pred", str(tmp_path / "one.json")]) == 2  # no scores
+    # each line keeps the teacher's score: the labels also read as predictions, and train soft root peaks
+    assert all(len(r["scores"]) == len(r["lines"]) and all(0.2 <= v <= 1 for v in r["scores"]) for r in one)
+    det = tplsd.Detector(teacher, "mlsd", threshold=0.2, min_length=5)
+    first = det.detect(photos / one[0]["filename"])
+    np.testing.assert_allclose(one[0]["scores"], first.scores, atol=5e-5)
+    assert main(["eval", "--gt", str(tmp_path / "one.json"), "--pred", str(tmp_path / "one.json")]) == 0
+    soft = LineDataset(tmp_path / "one.json", photos, input_size=64, map_stride=2, spec="mobile",
+                       targets={"score_full": 1.0})
+    assert soft[0]["root"].max() < ds[0]["root"].max() == 1.0
     assert main(["label", str(photos), "--model", teacher, "--out", str(tmp_path / "none" / "x.json")]) == 2
 
 
@@ -353,3 +362,27 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     trained = [c for k, c in enumerate(cfgs) if "blend" not in r["stage"][k]]
     assert len({c["run"]["seed"] for c in trained}) == len(trained) == 8  # each trained stage draws its own samples
     assert main(["train", "--recipe", "default", "--config", "tiny"]) == 2
+
+
+def test_label_scores_are_read_checked_and_follow_their_lines_through_augmentation(tmp_path):
+    from tplsd.io import load_ground_truth
+
+    lines = [[10, 10, 30, 10], [5, 50, 5, 90], [60, 60, 95, 95]]
+    rec = {"filename": "a.png", "width": 100, "height": 100, "lines": lines, "scores": [0.3, 0.9, 0.5]}
+    (tmp_path / "gt.json").write_text(json.dumps([rec]))
+    np.testing.assert_array_equal(load_ground_truth(tmp_path / "gt.json")[0]["scores"], np.float32([0.3, 0.9, 0.5]))
+    for bad, msg in (([0.3, 0.9], "2 scores for 3 lines"), ([0.3, 0.9, 2.0], r"in \[0, 1\]"), (["x", 1, 1], "numbers")):
+        (tmp_path / "bad.json").write_text(json.dumps([{**rec, "scores": bad}]))
+        with pytest.raises(tplsd.FormatError, match=f"entry 0 \\(a.png\\): .*{msg}"):
+            load_ground_truth(tmp_path / "bad.json")
+    # A 2x zoom keeps some lines and drops others: the index says which, in order.
+    rng_lines = np.random.default_rng(0).uniform(0, 100, (40, 4))
+    img = np.zeros((100, 100, 3), np.uint8)
+    aug = Augment(hflip=0, vflip=0, rotate=0, scale=(2, 2))
+    _, kept, idx = aug(img, rng_lines, np.random.default_rng(5), return_index=True)
+    _, plain = aug(img, rng_lines, np.random.default_rng(5))
+    np.testing.assert_array_equal(kept, plain)
+    assert 0 < len(idx) < len(rng_lines) and np.all(np.diff(idx) > 0)
+    d_in, d_out = rng_lines[idx, 2:] - rng_lines[idx, :2], kept[:, 2:] - kept[:, :2]
+    cross = (d_in[:, 0] * d_out[:, 1] - d_in[:, 1] * d_out[:, 0]) / np.hypot(*d_in.T) / np.hypot(*d_out.T)
+    np.testing.assert_allclose(cross, 0, atol=1e-4)  # each kept line is its input line, moved and clipped

@@ -194,7 +194,7 @@ def test_bundled_configs_load_and_build():
         load_config("nope")
     assert set(DEFAULTS) == {"model", "data", "augment", "optim", "loss", "distill", "run", "targets", "decode"}
     assert DEFAULTS["distill"]["teacher"] == ""  # distillation is off unless a teacher is given
-    assert DEFAULTS["targets"] == {"sigma": 1.0, "window": 5, "along_radius": 0.0, "along_weight": 1.0}
+    assert DEFAULTS["targets"] == {"sigma": 1.0, "window": 5, "along_radius": 0.0, "along_weight": 1.0, "score_full": 0.0}
     assert load_config("tiny", ["targets.along_radius=1.0"])["targets"]["along_radius"] == 1.0
 
 

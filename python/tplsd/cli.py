@@ -516,8 +516,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     lb = sub.add_parser("label", help="label images with a teacher model, as training ground truth",
                         description="Run a teacher model on images (folders are searched recursively) and write "
-                                    "its segments as Wireframe-layout ground truth [{filename, width, height, lines}], "
-                                    "which tplsd train --data and tplsd eval --gt read. Deterministic; unreadable "
+                                    "its segments as Wireframe-layout ground truth [{filename, width, height, lines, scores}], "
+                                    "which tplsd train --data and tplsd eval --gt read (scores: the teacher's, for "
+                                    "targets.score_full; the file also reads as tplsd eval --pred). Deterministic; unreadable "
                                     "images are named and skipped (exit status 1), the rest are kept.")
     lb.add_argument("images", nargs="+", help="image files or directories of images")
     lb.add_argument("--model", required=True, help="teacher ONNX model, e.g. mlsd_large_512_maps.onnx")

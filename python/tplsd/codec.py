@@ -174,14 +174,17 @@ def decode_batch(roots: np.ndarray, disps: np.ndarray, lines: Optional[np.ndarra
 
 
 def encode(lines, image_size: Tuple[float, float], map_size: Tuple[int, int] = (320, 320), *, sigma: float = 1.0,
-           window: int = 5, along_radius: float = 0.0, along_weight: float = 1.0) -> dict:
+           window: int = 5, along_radius: float = 0.0, along_weight: float = 1.0, scores=None,
+           score_full: float = 0.0) -> dict:
     """TP-LSD training targets for segments ``lines`` ``(N, 4)`` given in pixels of an image of
     ``image_size = (width, height)``, on maps of ``map_size = (height, width)``:
 
     - ``root`` ``(H, W)``: a Gaussian (``sigma`` map pixels, truncated to ``window x window``,
-      peak 1) at each midpoint's nearest pixel;
+      peak 1) at each midpoint's nearest pixel; with ``scores`` ``(N,)`` in [0, 1] (a teacher's
+      confidence in each line) and ``score_full > 0``, the peak is ``min(1, score / score_full)``
+      instead (a soft target; not in the paper; off by default);
     - ``disp`` ``(4, H, W)`` and ``disp_mask`` ``(H, W)``: ``(start - p, end - p)`` on the window
-      around each midpoint (where windows overlap, the higher Gaussian owns the pixel), mask 1;
+      around each midpoint (where windows overlap, the higher root value owns the pixel), mask 1;
       with ``along_radius > 0`` also on every other pixel within that many map pixels of a
       segment (the nearest one owns it), mask ``along_weight``: so a root found away from the
       midpoint still yields the whole segment (not in the paper; off by default);
@@ -202,7 +205,8 @@ def encode(lines, image_size: Tuple[float, float], map_size: Tuple[int, int] = (
     [[40.0, 80.0, 120.0, 80.0]]
     """
     a = np.asarray(lines, dtype=np.float32).reshape(-1, 4)
+    sc = None if scores is None else np.ascontiguousarray(scores, dtype=np.float32).reshape(-1)
     root, disp, mask, line, segs = _core.encode(a, (float(image_size[0]), float(image_size[1])),
                                                 (int(map_size[0]), int(map_size[1])), float(sigma), int(window),
-                                                float(along_radius), float(along_weight))
+                                                float(along_radius), float(along_weight), sc, float(score_full))
     return {"root": root, "disp": disp, "disp_mask": mask, "line": line, "segments": segs}

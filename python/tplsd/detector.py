@@ -279,9 +279,11 @@ def detect(image: ImageLike, model: Union[str, os.PathLike, None] = None, *, spe
 
 def label_images(det: Detector, paths, root: Union[str, os.PathLike], *, progress: bool = True):
     """Run ``det`` (a teacher) over image ``paths`` and return ``(records, failed)``: Wireframe-layout
-    ground truth ``[{"filename", "width", "height", "lines"}]`` with file names relative to
-    ``root`` (in the order given), and the paths that could not be read, which are skipped and
-    named on stderr. Deterministic for a given model and settings (what ``tplsd label`` writes)."""
+    ground truth ``[{"filename", "width", "height", "lines", "scores"}]`` with file names relative
+    to ``root`` (in the order given), and the paths that could not be read, which are skipped and
+    named on stderr. ``scores`` are the teacher's score of each line (readers of the Wireframe
+    layout ignore them; ``encode.score_power`` in training uses them). Deterministic for a given
+    model and settings (what ``tplsd label`` writes)."""
     import sys
 
     from tqdm.auto import tqdm
@@ -297,5 +299,6 @@ def label_images(det: Detector, paths, root: Union[str, os.PathLike], *, progres
             tqdm.write(f"skipped: {e}", file=sys.stderr)
             continue
         records.append({"filename": name, "width": r.width, "height": r.height,
-                        "lines": r.lines.astype(float).round(2).tolist()})
+                        "lines": r.lines.astype(float).round(2).tolist(),
+                        "scores": r.scores.astype(float).round(4).tolist()})
     return records, failed

@@ -82,8 +82,23 @@ def load_ground_truth(path: os.PathLike) -> List[Record]:
             lines = np.concatenate([j[edges[:, 0]], j[edges[:, 1]]], axis=1) if edges.size else np.zeros((0, 4))
         else:
             raise _core.FormatError(f"{where}: no 'lines' (nor 'junctions' and 'edges_positive')")
-        out.append({"filename": e["filename"], "width": e["width"], "height": e["height"], "lines": lines})
+        rec = {"filename": e["filename"], "width": e["width"], "height": e["height"], "lines": lines}
+        if "scores" in e:  # a teacher's confidence per line (`tplsd label`)
+            rec["scores"] = _scores(e["scores"], len(lines), where)
+        out.append(rec)
     return out
+
+
+def _scores(scores, n: int, where: str) -> np.ndarray:
+    try:
+        a = np.asarray(scores, dtype=np.float32).reshape(-1)
+    except (TypeError, ValueError, OverflowError) as err:
+        raise _core.FormatError(f"{where}: scores must be a list of numbers ({err})") from None
+    if len(a) != n:
+        raise _core.FormatError(f"{where}: {len(a)} scores for {n} lines")
+    if not np.all((a >= 0) & (a <= 1)):
+        raise _core.FormatError(f"{where}: scores must lie in [0, 1]")
+    return a
 
 
 def load_predictions(path: os.PathLike, ground_truth: Optional[List[Record]] = None) -> List[Record]:

@@ -1,7 +1,9 @@
 //! Training targets from ground-truth segments, TP-LSD's tri-point encoding (the paper, section 3):
 //!
 //! - root map: each midpoint marked at its nearest map pixel and smoothed by a Gaussian truncated
-//!   to a `window x window` square, peak 1 (overlapping Gaussians combine by maximum);
+//!   to a `window x window` square, peak 1 (overlapping Gaussians combine by maximum); with
+//!   [`encode_scored`] and [`EncodeConfig::score_full`] > 0, a segment's peak is its score divided
+//!   by `score_full`, at most 1 (a teacher's confidence as a soft target; not in the paper);
 //! - displacement map: `(start - p, end - p)` at every pixel `p` of the window around a midpoint,
 //!   with a mask of those pixels (where windows overlap, the segment whose Gaussian is higher there,
 //!   then the earlier one, owns the pixel); with `along_radius > 0`, also at every other pixel
@@ -34,11 +36,21 @@ pub struct EncodeConfig {
     pub along_radius: f32,
     /// The `disp_mask` value of those extra pixels: their weight in the displacement loss (1.0).
     pub along_weight: f32,
+    /// With scores ([`encode_scored`]): the score at and above which a segment's root peak is 1;
+    /// below it the peak is `score / score_full` (0.0: every peak 1, scores ignored).
+    pub score_full: f32,
 }
 
 impl Default for EncodeConfig {
     fn default() -> Self {
-        EncodeConfig { map_size: [320, 320], sigma: 1.0, window: 5, along_radius: 0.0, along_weight: 1.0 }
+        EncodeConfig {
+            map_size: [320, 320],
+            sigma: 1.0,
+            window: 5,
+            along_radius: 0.0,
+            along_weight: 1.0,
+            score_full: 0.0,
+        }
     }
 }
 
@@ -54,13 +66,25 @@ pub struct Targets {
     pub disp_mask: Array2<f32>,
     /// Line segmentation map `(H, W)`, 0 or 1.
     pub line: Array2<f32>,
-    /// Segments kept (in map coordinates, canonical order); ones whose midpoint lies outside the
-    /// map's span `[0, W] x [0, H]` are dropped.
+    /// Segments kept (in map coordinates, canonical order), each with its root peak as its score;
+    /// ones whose midpoint lies outside the map's span `[0, W] x [0, H]` are dropped.
     pub segments: Vec<Segment>,
 }
 
-/// Encodes segments given in image pixels of an image `image_size = [width, height]`.
+/// Encodes segments given in image pixels of an image `image_size = [width, height]`, every root
+/// peak 1.
 pub fn encode(lines: &[[f32; 4]], image_size: [f32; 2], cfg: &EncodeConfig) -> Result<Targets> {
+    encode_scored(lines, None, image_size, cfg)
+}
+
+/// [`encode`] with a score in [0, 1] per segment (a teacher's confidence), which sets its root
+/// peak when `cfg.score_full > 0`. Where Gaussians overlap, the higher value owns the pixel.
+pub fn encode_scored(
+    lines: &[[f32; 4]],
+    scores: Option<&[f32]>,
+    image_size: [f32; 2],
+    cfg: &EncodeConfig,
+) -> Result<Targets> {
     let [h, w] = cfg.map_size;
     if h == 0
         || w == 0
@@ -69,8 +93,17 @@ pub fn encode(lines: &[[f32; 4]], image_size: [f32; 2], cfg: &EncodeConfig) -> R
         || !(cfg.sigma > 0.0 && cfg.sigma.is_finite())
         || !(cfg.along_radius >= 0.0 && cfg.along_radius.is_finite())
         || !(cfg.along_weight > 0.0 && cfg.along_weight.is_finite())
+        || !(cfg.score_full >= 0.0 && cfg.score_full.is_finite())
     {
         return Err(Error::InvalidValue(format!("encoder settings out of range: {cfg:?}")));
+    }
+    if let Some(sc) = scores {
+        if sc.len() != lines.len() {
+            return Err(Error::Shape(format!("{} scores for {} lines", sc.len(), lines.len())));
+        }
+        if let Some((i, v)) = sc.iter().enumerate().find(|(_, v)| !(**v >= 0.0 && **v <= 1.0)) {
+            return Err(Error::InvalidValue(format!("score {i} is {v}; scores lie in [0, 1]")));
+        }
     }
     if !image_size.iter().all(|v| v.is_finite() && *v > 0.0) {
         return Err(Error::InvalidValue(format!("image size {image_size:?} is not positive")));
@@ -86,7 +119,11 @@ pub fn encode(lines: &[[f32; 4]], image_size: [f32; 2], cfg: &EncodeConfig) -> R
         if !l.iter().all(|v| v.is_finite()) {
             return Err(Error::NonFinite(format!("line {i} is {l:?}")));
         }
-        let s = Segment::new(l[0] * sx, l[1] * sy, l[2] * sx, l[3] * sy, 1.0).canonical();
+        let peak = match scores {
+            Some(sc) if cfg.score_full > 0.0 => (sc[i] / cfg.score_full).min(1.0),
+            _ => 1.0,
+        };
+        let s = Segment::new(l[0] * sx, l[1] * sy, l[2] * sx, l[3] * sy, peak).canonical();
         let m = s.midpoint();
         // The map spans [0, w] x [0, h] (crate::segment): a midpoint on it whose nearest pixel
         // lies past the last column or row (x > w - 0.5) belongs to that last column or row, and
@@ -104,7 +141,7 @@ pub fn encode(lines: &[[f32; 4]], image_size: [f32; 2], cfg: &EncodeConfig) -> R
                     continue;
                 }
                 let (xu, yu) = (x as usize, y as usize);
-                let g = (-((dx * dx + dy * dy) as f32) / (2.0 * cfg.sigma * cfg.sigma)).exp();
+                let g = peak * (-((dx * dx + dy * dy) as f32) / (2.0 * cfg.sigma * cfg.sigma)).exp();
                 // A free pixel, or a strictly higher Gaussian: so on equal values the earlier
                 // segment keeps the pixel. (root > 0 only where the mask is set.)
                 if mask[[yu, xu]] == 0.0 || g > root[[yu, xu]] {
@@ -229,6 +266,32 @@ mod tests {
         assert!(encode(&[], [16.0, 16.0], &EncodeConfig { window: 4, ..cfg.clone() }).is_err());
         // A midpoint outside the map is dropped, not wrapped.
         assert!(encode(&[[20.0, 20.0, 30.0, 30.0]], [16.0, 16.0], &cfg).unwrap().segments.is_empty());
+    }
+
+    #[test]
+    fn scores_set_the_root_peaks_and_the_higher_peak_owns_a_pixel() {
+        let cfg = EncodeConfig { map_size: [16, 16], score_full: 0.5, ..EncodeConfig::default() };
+        // Two horizontal segments whose midpoints (8, 8) and (9, 8) share most of their windows.
+        let lines = [[4.0, 8.0, 12.0, 8.0], [6.0, 8.0, 12.0, 8.0]];
+        let t = encode_scored(&lines, Some(&[0.2, 0.9]), [16.0, 16.0], &cfg).unwrap();
+        assert_eq!(t.root[[8, 9]], 1.0);
+        assert_eq!([t.segments[0].score, t.segments[1].score], [0.4, 1.0]);
+        // (8, 8): the second segment's Gaussian there (exp(-0.5) = 0.61) beats the first's peak 0.4.
+        assert!((t.root[[8, 8]] - (-0.5f32).exp()).abs() < 1e-6);
+        assert_eq!(t.disp[[0, 8, 8]], -2.0);
+        // (7, 8): the first's 0.4 exp(-0.5) = 0.24 beats the second's exp(-2) = 0.14.
+        assert!((t.root[[8, 7]] - 0.4 * (-0.5f32).exp()).abs() < 1e-6);
+        assert_eq!(t.disp[[0, 8, 7]], -3.0);
+        // Without score_full, or without scores, every peak is 1, as in `encode`.
+        let plain = encode(&lines, [16.0, 16.0], &EncodeConfig { score_full: 0.0, ..cfg.clone() }).unwrap();
+        let off =
+            encode_scored(&lines, Some(&[0.2, 0.9]), [16.0, 16.0], &EncodeConfig { score_full: 0.0, ..cfg.clone() });
+        assert_eq!(off.unwrap().root, plain.root);
+        assert_eq!(encode_scored(&lines, None, [16.0, 16.0], &cfg).unwrap().root, plain.root);
+        assert!(encode_scored(&lines, Some(&[0.5]), [16.0, 16.0], &cfg).is_err());
+        assert!(encode_scored(&lines, Some(&[0.5, 1.5]), [16.0, 16.0], &cfg).is_err());
+        assert!(encode_scored(&lines, Some(&[0.5, f32::NAN]), [16.0, 16.0], &cfg).is_err());
+        assert!(encode(&lines, [16.0, 16.0], &EncodeConfig { score_full: -1.0, ..cfg }).is_err());
     }
 
     #[test]

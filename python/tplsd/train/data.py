@@ -44,6 +44,7 @@ class Augment:
     (0: off; 0.3 moves each by up to about 30%), with a Gaussian blur or sensor noise one time in
     four each. ``crop``: train on a random ``crop x crop`` window of the model input (0: the whole
     input); the pixel scale stays the one of inference, the cost falls with the area.
+    Called with ``return_index=True`` it also returns the indices of the input lines kept.
     """
 
     hflip: float = 0.5
@@ -55,7 +56,7 @@ class Augment:
     photometric: float = 0.0
     crop: int = 0
 
-    def __call__(self, image: np.ndarray, lines: np.ndarray, rng: np.random.Generator):
+    def __call__(self, image: np.ndarray, lines: np.ndarray, rng: np.random.Generator, *, return_index: bool = False):
         if self.photometric > 0:
             image = photometric(image, self.photometric, rng)
         h, w = image.shape[:2]
@@ -74,8 +75,11 @@ class Augment:
         angle = math.radians(rng.uniform(-self.rotate, self.rotate)) if self.rotate > 0 else 0.0
         zoom = rng.uniform(*self.scale)
         if angle == 0.0 and zoom == 1.0:
-            return np.ascontiguousarray(image), clip_lines(lines, w, h, self.min_length)
-        return affine(np.ascontiguousarray(image), lines, angle, zoom, rng, self.min_length)
+            kept, idx = clip_lines(lines, w, h, self.min_length, return_index=True)
+            out = (np.ascontiguousarray(image), kept.astype(np.float32), idx)
+        else:
+            out = affine(np.ascontiguousarray(image), lines, angle, zoom, rng, self.min_length, return_index=True)
+        return out if return_index else out[:2]
 
 
 def photometric(image: np.ndarray, strength: float, rng: np.random.Generator) -> np.ndarray:
@@ -102,9 +106,11 @@ def photometric(image: np.ndarray, strength: float, rng: np.random.Generator) ->
     return np.asarray(out)
 
 
-def affine(image: np.ndarray, lines: np.ndarray, angle: float, zoom: float, rng, min_length: float):
+def affine(image: np.ndarray, lines: np.ndarray, angle: float, zoom: float, rng, min_length: float, *,
+           return_index: bool = False):
     """Rotate by ``angle`` (radians) about a point and zoom by at least ``zoom``, keeping the output
-    inside the source image; returns the warped image (same size) and the moved, clipped lines."""
+    inside the source image; returns the warped image (same size) and the moved, clipped lines
+    (and, with ``return_index``, the indices of the lines kept)."""
     h, w = image.shape[:2]
     c, s = math.cos(angle), math.sin(angle)
     # The zoom that keeps the rotated output rectangle inside the source.
@@ -124,19 +130,22 @@ def affine(image: np.ndarray, lines: np.ndarray, angle: float, zoom: float, rng,
     inv = np.linalg.inv(a)  # q = inv @ (p - b)
     p = lines.reshape(-1, 2) - b
     q = (p @ inv.T).reshape(-1, 4)
-    return np.asarray(img), clip_lines(q, w, h, min_length)
+    kept, idx = clip_lines(q, w, h, min_length, return_index=True)
+    return (np.asarray(img), kept.astype(np.float32)) + ((idx,) if return_index else ())
 
 
 def make_sample(image: np.ndarray, lines: np.ndarray, input_size: int, map_size: Optional[int] = None,
                 targets: Optional[Dict[str, float]] = None, spec: str = "tplsd", crop: int = 0,
-                rng: Optional[np.random.Generator] = None, min_length: float = 4.0) -> Dict[str, np.ndarray]:
+                rng: Optional[np.random.Generator] = None, min_length: float = 4.0,
+                scores: Optional[np.ndarray] = None) -> Dict[str, np.ndarray]:
     """Resize to ``input_size`` (aspect ratio ignored, as at inference), preprocess like
     :class:`tplsd.Detector` with the spec preset ``spec`` (the model's ``cfg.spec``) and encode
     the targets on ``map_size`` maps (default: the input size) with the :func:`tplsd.encode`
     settings ``targets`` (``sigma``, ``window``, ``along_radius``, ``along_weight``; default: the
     paper's). ``crop`` > 0 keeps a random ``crop x crop`` window (drawn from ``rng``, on whole
     map pixels) of the preprocessed input, its segments clipped to it and dropped when shorter
-    than ``min_length``.
+    than ``min_length``. ``scores`` ``(N,)``: each line's teacher score, for the ``score_full``
+    setting of ``targets``.
     Returns ``image`` ``(3, S, S)`` float32, ``root``, ``disp``, ``disp_mask``, ``line`` and
     ``lines`` (the segments in input pixels)."""
     h, w = image.shape[:2]
@@ -150,9 +159,11 @@ def make_sample(image: np.ndarray, lines: np.ndarray, input_size: int, map_size:
         c, mc = int(crop), int(crop) * m // s
         x0, y0 = (int(v) * (s // m) for v in (rng or np.random.default_rng()).integers(0, (s - c) // (s // m) + 1, 2))
         x = np.ascontiguousarray(x[:, y0:y0 + c, x0:x0 + c])
-        lines = clip_lines(lines - np.array([x0, y0, x0, y0], np.float32), c, c, min_length)
+        lines, idx = clip_lines(lines - np.array([x0, y0, x0, y0], np.float32), c, c, min_length, return_index=True)
+        lines = lines.astype(np.float32)
+        scores = None if scores is None else np.asarray(scores)[idx]
         s, m = c, mc
-    t = encode(lines, (s, s), (m, m), **(targets or {}))  # type: ignore[arg-type]  # each its own type
+    t = encode(lines, (s, s), (m, m), scores=scores, **(targets or {}))  # type: ignore[arg-type]  # each its own type
     return {"image": x, "root": t["root"], "disp": t["disp"], "disp_mask": t["disp_mask"], "line": t["line"],
             "lines": lines}
 
@@ -173,12 +184,15 @@ class _Samples(torch.utils.data.Dataset):
     map_size: int
     targets: Optional[Dict[str, float]]
 
-    def sample(self, image: np.ndarray, lines: np.ndarray, rng: np.random.Generator) -> Dict[str, np.ndarray]:
+    def sample(self, image: np.ndarray, lines: np.ndarray, rng: np.random.Generator,
+               scores: Optional[np.ndarray] = None) -> Dict[str, np.ndarray]:
         crop, min_length = 0, 4.0
         if self.augment is not None:
-            image, lines = self.augment(image, lines, rng)
+            image, lines, idx = self.augment(image, lines, rng, return_index=True)
+            scores = None if scores is None else np.asarray(scores)[idx]
             crop, min_length = self.augment.crop, self.augment.min_length
-        return make_sample(image, lines, self.input_size, self.map_size, self.targets, self.spec, crop, rng, min_length)
+        return make_sample(image, lines, self.input_size, self.map_size, self.targets, self.spec, crop, rng, min_length,
+                           scores)
 
 
 class SynthDataset(_Samples):
@@ -291,9 +305,10 @@ class LineDataset(_Samples):
         return self.item(i, [self.seed, self.epoch, int(i)])
 
     def item(self, i: int, key) -> Dict[str, np.ndarray]:
-        """Sample ``i``, augmented with the random stream of ``key``."""
+        """Sample ``i``, augmented with the random stream of ``key``; its lines' ``scores`` (where the
+        annotations have them, as ``tplsd label`` writes) go to the encoder."""
         image, lines, _ = self.raw(i)
-        return self.sample(image, lines, np.random.default_rng(key))
+        return self.sample(image, lines, np.random.default_rng(key), self.records[i].get("scores"))
 
 
 def hash_subset(records: List[Dict], n: int) -> List[Dict]:

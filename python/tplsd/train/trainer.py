@@ -84,8 +84,10 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
     # soft targets for the student's, added to the loss with these weights (losses.distill_loss).
     # Needs a `mobile` network.
     "distill": {"teacher": "", "spec": "mlsd", "root_output": "", "scale": 1.0, "root": 50.0, "disp": 1.0, "min_score": 0.1},
-    # tplsd.encode's settings; along_radius > 0 adds displacement targets near every segment
-    "targets": {"sigma": 1.0, "window": 5, "along_radius": 0.0, "along_weight": 1.0},
+    # tplsd.encode's settings; along_radius > 0 adds displacement targets near every segment;
+    # score_full > 0 sets each labelled line's root peak to min(1, score / score_full), the scores
+    # of `tplsd label` (a teacher's confidence; lines without scores keep peak 1)
+    "targets": {"sigma": 1.0, "window": 5, "along_radius": 0.0, "along_weight": 1.0, "score_full": 0.0},
     "run": {"seed": 0, "workers": 2, "threads": 0, "amp": True, "log_every": 20, "checkpoint_every": 200,
             "val_every": 10, "device": "auto", "max_steps": 0},  # max_steps: stop (resumably) after N steps
     # validation decoding (tplsd.DecodeOptions); dedupe > 0 (map pixels) for models trained with
