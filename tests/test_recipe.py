@@ -319,7 +319,7 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     # each stage is a full config (the toy recipe above covers a stage started from the previous one)
     cfgs = [stage_config(r, k, Path("o")) for k in range(len(r["stage"]))]
     pth = str(Path(shared) / "models" / "mlsd" / "mlsd_tiny_512_fp32.pth")
-    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd"] * 9
+    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd"] * 10
     assert cfgs[0]["model"]["encoder_init"] == pth and not cfgs[0]["distill"]["teacher"]
     # the second starts from the first (not from M-LSD's weights again), is taught by M-LSD tiny and
     # keeps the first's data and augmentation
@@ -358,9 +358,16 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     assert last["data"]["mix"] == cfgs[4]["data"]["mix"] and last["augment"] == framing["augment"]
     assert last["loss"] == direction["loss"] and last["distill"] == framing["distill"]
     assert (last["optim"]["lr"], last["optim"]["epochs"], last["optim"]["milestones"]) == (1e-4, 2, [1])
+    # the tenth repeats the ninth from its weights, with the teacher's scores setting the root peaks
+    soft = cfgs[9]
+    assert soft["model"]["init"] == str(Path("o") / "all-photos" / "last.pt") and soft["targets"]["score_full"] == 0.5847
+    assert {k: v for k, v in soft.items() if k not in ("model", "targets", "run")} == \
+        {k: v for k, v in last.items() if k not in ("model", "targets", "run")}
+    assert {k: v for k, v in soft["targets"].items() if k != "score_full"} == \
+        {k: v for k, v in last["targets"].items() if k != "score_full"} and last["targets"]["score_full"] == 0.0
     assert r["export"]["input_size"] == 352
     trained = [c for k, c in enumerate(cfgs) if "blend" not in r["stage"][k]]
-    assert len({c["run"]["seed"] for c in trained}) == len(trained) == 8  # each trained stage draws its own samples
+    assert len({c["run"]["seed"] for c in trained}) == len(trained) == 9  # each trained stage draws its own samples
     assert main(["train", "--recipe", "default", "--config", "tiny"]) == 2
 
 
