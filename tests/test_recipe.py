@@ -378,7 +378,8 @@ def test_label_scores_are_read_checked_and_follow_their_lines_through_augmentati
     rec = {"filename": "a.png", "width": 100, "height": 100, "lines": lines, "scores": [0.3, 0.9, 0.5]}
     (tmp_path / "gt.json").write_text(json.dumps([rec]))
     np.testing.assert_array_equal(load_ground_truth(tmp_path / "gt.json")[0]["scores"], np.float32([0.3, 0.9, 0.5]))
-    for bad, msg in (([0.3, 0.9], "2 scores for 3 lines"), ([0.3, 0.9, 2.0], r"in \[0, 1\]"), (["x", 1, 1], "numbers")):
+    for bad, msg in (([0.3, 0.9], "2 scores for 3 lines"), ([0.3, 0.9, 2.0], r"in \[0, 1\]"), (["x", 1, 1], "numbers"),
+                     ([0.3, 0.9, 3.4e38], r"in \[0, 1\]"), ([[0.3, 0.9, 0.5]], "flat list")):
         (tmp_path / "bad.json").write_text(json.dumps([{**rec, "scores": bad}]))
         with pytest.raises(tplsd.FormatError, match=f"entry 0 \\(a.png\\): .*{msg}"):
             load_ground_truth(tmp_path / "bad.json")

@@ -90,15 +90,17 @@ def load_ground_truth(path: os.PathLike) -> List[Record]:
 
 
 def _scores(scores, n: int, where: str) -> np.ndarray:
-    try:
-        a = np.asarray(scores, dtype=np.float32).reshape(-1)
+    try:  # float64 first: a huge value must fail the range check, not overflow a cast
+        a = np.asarray(scores, dtype=np.float64)
     except (TypeError, ValueError, OverflowError) as err:
         raise _core.FormatError(f"{where}: scores must be a list of numbers ({err})") from None
+    if a.ndim != 1:
+        raise _core.FormatError(f"{where}: scores must be a flat list of numbers, one per line")
     if len(a) != n:
         raise _core.FormatError(f"{where}: {len(a)} scores for {n} lines")
     if not np.all((a >= 0) & (a <= 1)):
         raise _core.FormatError(f"{where}: scores must lie in [0, 1]")
-    return a
+    return a.astype(np.float32)
 
 
 def load_predictions(path: os.PathLike, ground_truth: Optional[List[Record]] = None) -> List[Record]:
