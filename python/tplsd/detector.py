@@ -282,7 +282,7 @@ def label_images(det: Detector, paths, root: Union[str, os.PathLike], *, progres
     ground truth ``[{"filename", "width", "height", "lines", "scores"}]`` with file names relative
     to ``root`` (in the order given), and the paths that could not be read, which are skipped and
     named on stderr. ``scores`` are the teacher's score of each line (readers of the Wireframe
-    layout ignore them; ``encode.score_power`` in training uses them). Deterministic for a given
+    layout ignore them; ``[targets] score_full`` in training uses them). Deterministic for a given
     model and settings (what ``tplsd label`` writes)."""
     import sys
 
