@@ -49,7 +49,8 @@ def scenes(count: int):
         s = render(VAL_SEED + k, 320)
         gt = {"filename": f"synth_{VAL_SEED + k}.png", "width": 320, "height": 320}
         plain[0].append(s.image)
-        plain[1].append({**gt, "lines": clip_lines(s.lines, 320, 320)})
+        # float32, as the validation numbers in MODEL_CARD.md were computed
+        plain[1].append({**gt, "lines": clip_lines(s.lines, 320, 320).astype(np.float32)})
         rng = np.random.default_rng([VAL_SEED + k, 7])
         img, lines = affine(s.image, s.lines, 0.0, rng.uniform(*ZOOM), rng, 4.0)
         zoomed[0].append(img)

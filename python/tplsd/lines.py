@@ -33,7 +33,8 @@ def rescale_lines(lines: np.ndarray, sx: float, sy: float) -> np.ndarray:
 def clip_lines(lines: np.ndarray, w: float, h: float, min_length: float = 0.0, *, return_index: bool = False):
     """Clip segments ``(N, 4)`` to the image ``[0, w] x [0, h]`` (vectorised Liang-Barsky) and
     drop those shorter than ``min_length`` afterwards; ``return_index`` also returns the indices
-    of the segments kept."""
+    of the segments kept. The segments come back as float64, the precision they are clipped in,
+    with or without the indices (cast them where float32 is wanted)."""
     lines = np.asarray(lines, np.float64).reshape(-1, 4)
     p, d = lines[:, :2], lines[:, 2:] - lines[:, :2]
     t0, t1 = np.zeros(len(lines)), np.ones(len(lines))
@@ -53,7 +54,7 @@ def clip_lines(lines: np.ndarray, w: float, h: float, min_length: float = 0.0, *
     out[:, [1, 3]] = out[:, [1, 3]].clip(0, h)
     keep &= np.hypot(out[:, 2] - out[:, 0], out[:, 3] - out[:, 1]) >= min_length
     idx = np.flatnonzero(keep)
-    return (out[idx], idx) if return_index else out[idx].astype(np.float32)
+    return (out[idx], idx) if return_index else out[idx]
 
 
 def flip_lines(lines: np.ndarray, w: float, h: float, horizontal: bool) -> np.ndarray:
