@@ -86,10 +86,10 @@ def test_flipped_image_has_flipped_targets():
 
 
 def test_clip_lines_drops_short_and_outside():
-    l = clip_lines(np.array([[-10, 5, 50, 5], [200, 200, 300, 300], [3, 3, 5, 3], [10, -20, 10, 200]]), 64, 48, 4)
+    lines = np.array([[-10, 5, 50, 5], [200, 200, 300, 300], [3, 3, 5, 3], [10, -20, 10, 200]])
+    l = clip_lines(lines, 64, 48, 4)
     np.testing.assert_allclose(l, [[0, 5, 50, 5], [10, 0, 10, 48]])  # the image spans [0, 64] x [0, 48]
-    kept, idx = clip_lines(np.array([[-10, 5, 50, 5], [200, 200, 300, 300], [3, 3, 5, 3], [10, -20, 10, 200]]),
-                           64, 48, 4, return_index=True)
+    kept, idx = clip_lines(lines, 64, 48, 4, return_index=True)
     assert l.dtype == kept.dtype == np.float64  # one dtype with or without the indices
     np.testing.assert_array_equal(kept, l)
     assert idx.tolist() == [0, 3]
