@@ -60,6 +60,13 @@ impl Segment {
     /// Returns `None` when no part of it lies inside.
     pub fn clipped(self, w: f32, h: f32) -> Option<Self> {
         let d = self.end - self.start;
+        if !d.is_finite() && self.start.is_finite() && self.end.is_finite() {
+            // Endpoints near f32's limits on opposite sides overflow `d` (inf * 0 then gave a NaN
+            // endpoint; found by fuzzing). Clipping is scale-invariant and halving is exact, so
+            // clip the half-size segment in the half-size box.
+            let half = Segment { start: self.start * 0.5, end: self.end * 0.5, score: self.score };
+            return half.clipped(w * 0.5, h * 0.5).map(|c| Segment { start: c.start * 2.0, end: c.end * 2.0, ..c });
+        }
         let (mut t0, mut t1) = (0.0f32, 1.0f32);
         for (p, q) in [(-d.x, self.start.x), (d.x, w - self.start.x), (-d.y, self.start.y), (d.y, h - self.start.y)] {
             if p == 0.0 {
@@ -78,9 +85,11 @@ impl Segment {
         if t0 > t1 {
             return None;
         }
-        // Endpoints already inside keep their exact values.
-        let start = if t0 > 0.0 { self.start + d * t0 } else { self.start };
-        let end = if t1 < 1.0 { self.start + d * t1 } else { self.end };
+        // Endpoints already inside keep their exact values; new ones are clamped to the box, which
+        // they can miss by rounding (an ulp for ordinary segments, far more near f32's limits).
+        let (lo, hi) = (Vec2::ZERO, Vec2::new(w, h));
+        let start = if t0 > 0.0 { (self.start + d * t0).clamp(lo, hi) } else { self.start };
+        let end = if t1 < 1.0 { (self.start + d * t1).clamp(lo, hi) } else { self.end };
         Some(Segment { start, end, score: self.score })
     }
 }
@@ -95,6 +104,20 @@ mod tests {
         assert_eq!(s.to_array(), [2.0, 3.0, 5.0, 1.0]);
         let v = Segment::new(4.0, 9.0, 4.0, 2.0, 0.5).canonical();
         assert_eq!(v.to_array(), [4.0, 2.0, 4.0, 9.0]);
+    }
+
+    #[test]
+    fn clipping_endpoints_near_the_f32_limits_gives_finite_endpoints() {
+        // Found by fuzz/fuzz_targets/decode.rs: the endpoints' difference overflowed to infinity.
+        // At that scale f32 cannot place the crossing (an ulp of 3e38 is 2e31), so what is asserted
+        // is a finite segment inside the box on the same vertical line.
+        let s = Segment::new(31.0, 3e38, 31.0, -3e38, 1.0).clipped(62.0, 62.0).unwrap();
+        let [x1, y1, x2, y2] = s.to_array();
+        assert_eq!((x1, x2), (31.0, 31.0));
+        assert!((0.0..=62.0).contains(&y1) && (0.0..=62.0).contains(&y2), "{s:?}");
+        let d = Segment::new(-3e38, -3e38, 3e38, 3e38, 1.0).clipped(10.0, 10.0).unwrap();
+        assert!(d.to_array().iter().all(|v| (0.0..=10.0).contains(v)), "{d:?}");
+        assert!(Segment::new(-3e38, 20.0, 3e38, 20.0, 1.0).clipped(10.0, 10.0).is_none());
     }
 
     #[test]
