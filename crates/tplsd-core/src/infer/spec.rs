@@ -176,7 +176,28 @@ impl ModelSpec {
         let spec: ModelSpec =
             serde_json::from_str(text).map_err(|e| Error::format(origin, format!("invalid model spec: {e}")))?;
         spec.check_decode(&spec.decode).map_err(|e| Error::format(origin, e.to_string()))?;
+        spec.check_numbers().map_err(|e| Error::format(origin, e.to_string()))?;
         Ok(spec)
+    }
+
+    /// What a JSON spec cannot hold, refused: a number beyond f32's range parses to infinity,
+    /// which [`Self::to_json`] would write as `null` (found by fuzzing). A zero `std` would divide
+    /// the input by zero.
+    fn check_numbers(&self) -> Result<()> {
+        if !self.decode.threshold.is_finite() {
+            return Err(Error::InvalidValue(format!(
+                "decode.threshold = {}: expected a finite number",
+                self.decode.threshold
+            )));
+        }
+        if let Normalize::MeanStd { mean, std } = self.normalize {
+            if !(mean.iter().all(|v| v.is_finite()) && std.iter().all(|v| v.is_finite() && *v > 0.0)) {
+                return Err(Error::InvalidValue(format!(
+                    "normalize: mean {mean:?} and std {std:?}: expected finite numbers, std > 0"
+                )));
+            }
+        }
+        Ok(())
     }
 
     /// A preset name, or else a path to a JSON file.
@@ -245,6 +266,22 @@ mod tests {
         let e = ModelSpec::from_json("{\"family\": 3}", Path::new("bad.json")).unwrap_err();
         assert!(e.to_string().starts_with("bad.json: invalid model spec"), "{e}");
         assert!(ModelSpec::from_name_or_file("no-such-spec").is_err());
+    }
+
+    #[test]
+    fn numbers_a_json_spec_cannot_hold_are_refused() {
+        // Found by fuzz/fuzz_targets/spec.rs: a threshold of 4e113 parsed to f32 infinity, which
+        // to_json wrote as null, so the spec did not re-parse.
+        let json = ModelSpec::mobile().to_json();
+        let thr = format!("\"threshold\":{}", ModelSpec::mobile().decode.threshold);
+        assert!(json.contains(&thr), "{json}");
+        let huge = json.replace(&thr, "\"threshold\":4e113");
+        let e = ModelSpec::from_json(&huge, Path::new("huge.json")).unwrap_err().to_string();
+        assert!(e.starts_with("huge.json: ") && e.contains("decode.threshold = inf"), "{e}");
+        let zero_std = json.replace("\"std\":[0.5,0.5,0.5]", "\"std\":[0.5,0.0,0.5]");
+        assert_ne!(zero_std, json);
+        let e = ModelSpec::from_json(&zero_std, Path::new("std.json")).unwrap_err().to_string();
+        assert!(e.contains("std > 0"), "{e}");
     }
 
     #[test]
