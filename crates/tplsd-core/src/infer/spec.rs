@@ -190,12 +190,12 @@ impl ModelSpec {
                 self.decode.threshold
             )));
         }
-        if let Normalize::MeanStd { mean, std } = self.normalize {
-            if !(mean.iter().all(|v| v.is_finite()) && std.iter().all(|v| v.is_finite() && *v > 0.0)) {
-                return Err(Error::InvalidValue(format!(
-                    "normalize: mean {mean:?} and std {std:?}: expected finite numbers, std > 0"
-                )));
-            }
+        if let Normalize::MeanStd { mean, std } = self.normalize
+            && !(mean.iter().all(|v| v.is_finite()) && std.iter().all(|v| v.is_finite() && *v > 0.0))
+        {
+            return Err(Error::InvalidValue(format!(
+                "normalize: mean {mean:?} and std {std:?}: expected finite numbers, std > 0"
+            )));
         }
         Ok(())
     }
