@@ -50,11 +50,11 @@ def clip_segment(x1, y1, x2, y2, w, h):
                 t1 = min(t1, t)
     if t0 > t1:
         return None
-    def inside(x, y):  # new endpoints are clamped to the box (rounding can leave them an ulp out)
+    def clamp_to_box(x, y):  # new endpoints are clamped to the box (rounding can leave them an ulp out)
         return min(max(f(x), f(0)), w), min(max(f(y), f(0)), h)
 
-    s = inside(x1 + dx * t0, y1 + dy * t0) if t0 > 0 else (x1, y1)
-    e = inside(x1 + dx * t1, y1 + dy * t1) if t1 < 1 else (x2, y2)
+    s = clamp_to_box(x1 + dx * t0, y1 + dy * t0) if t0 > 0 else (x1, y1)
+    e = clamp_to_box(x1 + dx * t1, y1 + dy * t1) if t1 < 1 else (x2, y2)
     return [s[0], s[1], e[0], e[1]]
 
 
