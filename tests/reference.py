@@ -296,7 +296,9 @@ def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold
     for m, score in segs:
         seg = [m[0] * sx, m[1] * sy, m[2] * sx, m[3] * sy]
         if clip:
-            seg = clip_segment(*seg, np.float32(w) * sx, np.float32(h) * sy) or seg
+            seg = clip_segment(*seg, np.float32(w) * sx, np.float32(h) * sy)
+            if seg is None:  # no part of it in the image
+                continue
         if canonical and (seg[2] < seg[0] or (seg[2] == seg[0] and seg[3] < seg[1])):
             seg = [seg[2], seg[3], seg[0], seg[1]]
         lines.append(seg)

@@ -220,15 +220,19 @@ def _rust_and_reference(root, disp, line, cfg):
 def _refinement_equals_reference(cfg, field, rng, shape, passes):
     """Ridged random maps of ``shape`` decoded with ``cfg``: Rust equal to the reference, and the
     refinement ``field`` moving some segments. Returns ``(root, line, disp)``, the segments and
-    the same decoding without ``field``."""
+    the same decoding without ``field`` (as many segments only with ``clip=False``)."""
     root, line, disp = _ridged_maps(rng, *shape, passes, cfg.get("logits", False))
     (got, scores), (ref, ref_scores) = _rust_and_reference(root, disp, line, cfg)
     plain, _ = tplsd.decode(root, disp, line, threshold=0.0, **_options(cfg, [field]))
-    assert got.shape == ref.shape == plain.shape and len(got) > 20
+    assert got.shape == ref.shape and len(got) > 20
     # float64 inside both (equal here to the last bit without logits, where the sigmoids may differ)
     np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0)
     np.testing.assert_array_max_ulp(scores, ref_scores, maxulp=2)  # two roundings of exp (logits)
-    moved = np.abs(got - plain).max(1) > 1e-3
+    # Unclipped, the refinement keeps every segment (clipping drops those it moves out of the image).
+    refined, _ = tplsd.decode(root, disp, line, threshold=0.0, **dict(_options(cfg), clip=False))
+    unrefined, _ = tplsd.decode(root, disp, line, threshold=0.0, **dict(_options(cfg, [field]), clip=False))
+    assert refined.shape == unrefined.shape
+    moved = np.abs(refined - unrefined).max(1) > 1e-3
     assert moved.sum() >= 5, f"{field} should move some segments on maps with ridges"
     return (root, line, disp), got, plain
 
@@ -322,9 +326,11 @@ def test_extend_equals_reference_on_random_maps(cfg, seed):
         return
     np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0)
     np.testing.assert_array_max_ulp(scores, ref_scores, maxulp=2)
-    plain, _ = tplsd.decode(root, disp, line, threshold=0.0, **_options(cfg, ["extend_min_line"]))
+    # unclipped, so that both keep every segment (growing can bring one into the image)
+    grown, _ = tplsd.decode(root, disp, line, threshold=0.0, **dict(_options(cfg), clip=False))
+    plain, _ = tplsd.decode(root, disp, line, threshold=0.0, **dict(_options(cfg, ["extend_min_line"]), clip=False))
     length = lambda a: np.hypot(a[:, 2] - a[:, 0], a[:, 3] - a[:, 1])
-    assert (length(got) > length(plain) + 1e-3).sum() >= 3, "extend should grow some segments on maps with ridges"
+    assert (length(grown) > length(plain) + 1e-3).sum() >= 3, "extend should grow some segments on maps with ridges"
 
 
 def test_extend_grows_a_segment_to_where_its_line_ends_and_not_past_a_corner():

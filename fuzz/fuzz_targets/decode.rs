@@ -1,5 +1,5 @@
 //! decode(): random map shapes, values and decoder settings give segments or an error, never a
-//! panic, and the segments are finite.
+//! panic, and the segments are finite (and, when clipped, inside the image).
 #![no_main]
 use libfuzzer_sys::fuzz_target;
 use tplsd_core::ndarray::{Array2, Array3};
@@ -33,9 +33,12 @@ fuzz_target!(|data: &[u8]| {
     let disp = Array3::from_shape_fn((4, h, w), |_| b.value());
     let line = Array2::from_shape_fn((h, w), |_| b.value());
     let Ok(maps) = Maps::new(root.view(), disp.view(), with_line.then(|| line.view())) else { return };
+    let (bw, bh) = (w as f32 * cfg.scale[0], h as f32 * cfg.scale[1]);
+    let inside = |x: f32, y: f32| (0.0..=bw).contains(&x) && (0.0..=bh).contains(&y);
     if let Ok(segs) = decode(&maps, &cfg) {
         for s in segs {
             assert!(s.start.is_finite() && s.end.is_finite() && s.score.is_finite(), "{s:?} from {cfg:?}");
+            assert!(!cfg.clip || (inside(s.start.x, s.start.y) && inside(s.end.x, s.end.y)), "{s:?} outside {bw} x {bh} from {cfg:?}");
         }
     }
 });

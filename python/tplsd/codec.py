@@ -80,7 +80,7 @@ class DecodeOptions(TypedDict, total=False):
       ``encode(..., along_radius > 0)``, whose roots along a segment all point at its ends)
     - ``refine`` the refinements on the line map and merging (:class:`Refine`; all off)
     - ``scale`` map-to-image scale, a number or ``(sx, sy)`` (1)
-    - ``clip`` clip segments to ``[0, W*sx] x [0, H*sy]`` (True)
+    - ``clip`` clip segments to ``[0, W*sx] x [0, H*sy]``, dropping those with no part in it (True)
     - ``canonical_order`` start = left-most endpoint, the upper one if vertical (True)
     """
 

@@ -91,4 +91,11 @@ fn model_without_spec_metadata_is_a_clear_error() {
     assert!(Detector::builder(shared.join("models/mlsd/mlsd_tiny_320_maps.onnx")).spec(wrong).build().is_err());
     let e = Detector::builder("/no/model.onnx").spec(ModelSpec::mlsd()).build().unwrap_err();
     assert!(e.to_string().contains("/no/model.onnx"), "{e}");
+    // A spec built in code is held to what a spec file is.
+    let zero_std = ModelSpec {
+        normalize: tplsd_core::infer::Normalize::MeanStd { mean: [0.5; 3], std: [0.5, 0.0, 0.5] },
+        ..ModelSpec::mlsd()
+    };
+    let e = Detector::builder(shared.join("models/mlsd/mlsd_tiny_320_maps.onnx")).spec(zero_std).build().unwrap_err();
+    assert!(e.to_string().contains("mlsd_tiny_320_maps.onnx: normalize") && e.to_string().contains("std > 0"), "{e}");
 }

@@ -37,7 +37,8 @@ pub struct DecodeConfig {
     /// from a pair or from one number for both axes.
     #[serde(deserialize_with = "number_or_pair")]
     pub scale: [f32; 2],
-    /// Clip segments to the image `[0, W_map * sx] x [0, H_map * sy]`, keeping their direction.
+    /// Clip segments to the image `[0, W_map * sx] x [0, H_map * sy]`, keeping their direction;
+    /// a segment with no part in it (both displacements pointing out of the image) is dropped.
     pub clip: bool,
     /// Put endpoints in canonical order (start = left-most; for vertical segments the upper one).
     pub canonical_order: bool,

@@ -22,7 +22,8 @@
 //!    angle under 3 degrees with their extents overlapping) is joined to it, which grows to cover
 //!    both and gains confidence: its score becomes `1 - (1 - s) * prod(1 - merge_weight * s_i)`
 //!    over the segments joined to it; the segments are then re-ranked by these scores;
-//! 8. coordinates are scaled to the image, clipped to it and put in canonical endpoint order.
+//! 8. coordinates are scaled to the image, clipped to it (a segment with no part in it is dropped)
+//!    and put in canonical endpoint order.
 //!
 
 mod config;
@@ -131,24 +132,26 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
     }
     let [sx, sy] = cfg.scale;
     let inside = |v: glam::Vec2| v.x >= 0.0 && v.y >= 0.0 && v.x <= bw && v.y <= bh;
-    kept.into_iter()
-        .map(|m| {
-            let mut s = Segment::new(m.start.x * sx, m.start.y * sy, m.end.x * sx, m.end.y * sy, m.score);
-            // Finite displacements can still overflow f32 once added and scaled (found by fuzzing).
-            if !(s.start.is_finite() && s.end.is_finite()) {
-                return Err(Error::NonFinite(format!(
-                    "a segment's endpoints overflow: {:?} to {:?} map pixels at scale {:?}",
-                    m.start, m.end, cfg.scale
-                )));
+    let mut out = Vec::with_capacity(kept.len());
+    for m in kept {
+        let mut s = Segment::new(m.start.x * sx, m.start.y * sy, m.end.x * sx, m.end.y * sy, m.score);
+        // Finite displacements can still overflow f32 once added and scaled (found by fuzzing).
+        if !(s.start.is_finite() && s.end.is_finite()) {
+            return Err(Error::NonFinite(format!(
+                "a segment's endpoints overflow: {:?} to {:?} map pixels at scale {:?}",
+                m.start, m.end, cfg.scale
+            )));
+        }
+        if cfg.clip && !(inside(s.start) && inside(s.end)) {
+            // The root point lies inside the image, but both displacements can point out of it.
+            match s.clipped(bw, bh) {
+                Some(c) => s = c,
+                None => continue, // no part of it in the image
             }
-            if cfg.clip && !(inside(s.start) && inside(s.end)) {
-                // The root point lies inside the image, so some part of the segment always does
-                // (and a merged segment contains its best piece, which has a root inside).
-                s = s.clipped(bw, bh).unwrap_or(s);
-            }
-            Ok(if cfg.canonical_order { s.canonical() } else { s })
-        })
-        .collect()
+        }
+        out.push(if cfg.canonical_order { s.canonical() } else { s });
+    }
+    Ok(out)
 }
 
 /// Decodes many images in parallel (rayon). The result for image `i` is at index `i`; an error
@@ -162,6 +165,30 @@ pub fn decode_batch(maps: &[Maps], cfg: &DecodeConfig) -> Result<Vec<Vec<Segment
 mod tests {
     use super::*;
     use ndarray::{Array2, Array3};
+
+    #[test]
+    fn clipping_drops_a_segment_with_no_part_in_the_image() {
+        // Both displacements of the root at (3, 1) point above the image: nothing of it is inside.
+        let mut root = Array2::<f32>::zeros((8, 8));
+        root[[1, 3]] = 0.9;
+        root[[5, 4]] = 0.8; // and one that crosses the right edge
+        let mut disp = Array3::<f32>::zeros((4, 8, 8));
+        for (c, v) in [-2.0, -4.0, 2.0, -3.0].into_iter().enumerate() {
+            disp[[c, 1, 3]] = v;
+        }
+        for (c, v) in [-2.0, 0.0, 6.0, 0.0].into_iter().enumerate() {
+            disp[[c, 5, 4]] = v;
+        }
+        let maps = Maps::new(root.view(), disp.view(), None).unwrap();
+        let cfg = |clip| DecodeConfig { clip, canonical_order: false, ..DecodeConfig::tplsd() };
+        let all = decode(&maps, &cfg(false)).unwrap();
+        assert_eq!(
+            all.iter().map(|s| s.to_array()).collect::<Vec<_>>(),
+            [[1.0, -3.0, 5.0, -2.0], [2.0, 5.0, 10.0, 5.0]]
+        );
+        let clipped = decode(&maps, &cfg(true)).unwrap();
+        assert_eq!(clipped.iter().map(|s| s.to_array()).collect::<Vec<_>>(), [[2.0, 5.0, 8.0, 5.0]]);
+    }
 
     #[test]
     fn a_segment_far_longer_than_the_map_is_not_refined() {

@@ -242,6 +242,7 @@ impl Detector {
     }
 
     fn check(session: Session, spec: ModelSpec, origin: &str) -> Result<Detector> {
+        spec.validate().map_err(|e| e.context(origin))?;
         let input = match &spec.input_name {
             Some(name) => session.inputs().iter().find(|i| i.name() == name),
             None => session.inputs().first(),

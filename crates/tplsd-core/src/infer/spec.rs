@@ -175,15 +175,23 @@ impl ModelSpec {
     pub fn from_json(text: &str, origin: &Path) -> Result<Self> {
         let spec: ModelSpec =
             serde_json::from_str(text).map_err(|e| Error::format(origin, format!("invalid model spec: {e}")))?;
-        spec.check_decode(&spec.decode).map_err(|e| Error::format(origin, e.to_string()))?;
-        spec.check_numbers().map_err(|e| Error::format(origin, e.to_string()))?;
+        spec.validate().map_err(|e| Error::format(origin, e.to_string()))?;
         Ok(spec)
     }
 
-    /// What a JSON spec cannot hold, refused: a number beyond f32's range parses to infinity,
-    /// which [`Self::to_json`] would write as `null` (found by fuzzing). A zero `std` would divide
-    /// the input by zero.
-    fn check_numbers(&self) -> Result<()> {
+    /// Checks the spec's own values: its decoder settings ([`Self::check_decode`]), a non-zero
+    /// input size, a finite threshold (a number beyond f32's range parses to infinity, which
+    /// [`Self::to_json`] would write as `null`: found by fuzzing) and a finite normalisation with
+    /// `std > 0` (a zero would divide the input by zero). [`Self::from_json`] and
+    /// [`DetectorBuilder::build`](super::DetectorBuilder::build) call it, so a spec built in code is
+    /// held to what a file is.
+    pub fn validate(&self) -> Result<()> {
+        self.check_decode(&self.decode)?;
+        if let Some(size) = self.input_size
+            && size.contains(&0)
+        {
+            return Err(Error::InvalidValue(format!("input_size = {size:?}: expected sizes > 0")));
+        }
         if !self.decode.threshold.is_finite() {
             return Err(Error::InvalidValue(format!(
                 "decode.threshold = {}: expected a finite number",
@@ -282,6 +290,40 @@ mod tests {
         assert_ne!(zero_std, json);
         let e = ModelSpec::from_json(&zero_std, Path::new("std.json")).unwrap_err().to_string();
         assert!(e.contains("std > 0"), "{e}");
+    }
+
+    #[test]
+    fn a_spec_built_in_code_is_checked_as_a_file_is() {
+        for spec in [ModelSpec::tplsd(), ModelSpec::mlsd(), ModelSpec::mobile()] {
+            spec.validate().unwrap();
+        }
+        let base = ModelSpec::mobile();
+        let bad = [
+            ("input_size", ModelSpec { input_size: Some([0, 352]), ..base.clone() }),
+            (
+                "decode.threshold",
+                ModelSpec { decode: DecodeConfig { threshold: f32::INFINITY, ..base.decode.clone() }, ..base.clone() },
+            ),
+            (
+                "normalize",
+                ModelSpec { normalize: Normalize::MeanStd { mean: [f32::NAN; 3], std: [0.5; 3] }, ..base.clone() },
+            ),
+            ("nms_kernel", ModelSpec { decode: DecodeConfig { nms_kernel: 2, ..base.decode.clone() }, ..base.clone() }),
+            (
+                "needs a line map",
+                ModelSpec {
+                    line_output: None,
+                    decode: DecodeConfig { refine: Refine { align_px: 1.5, ..Refine::OFF }, ..base.decode.clone() },
+                    ..base.clone()
+                },
+            ),
+        ];
+        for (name, spec) in bad {
+            let e = spec.validate().unwrap_err().to_string();
+            assert!(e.contains(name), "{name}: {e}");
+            let e = ModelSpec::from_json(&spec.to_json(), Path::new("s.json")).unwrap_err().to_string();
+            assert!(e.starts_with("s.json: "), "{name}: {e}");
+        }
     }
 
     #[test]
