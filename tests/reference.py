@@ -36,6 +36,8 @@ def clip_segment(x1, y1, x2, y2, w, h):
     """Liang-Barsky clipping to [0, w] x [0, h], in float32 like the Rust code."""
     f = np.float32
     x1, y1, x2, y2, w, h = map(f, (x1, y1, x2, y2, w, h))
+    if max(x1, x2) < 0 or max(y1, y2) < 0 or min(x1, x2) > w or min(y1, y2) > h:  # beyond one side
+        return None
     dx, dy = f(x2 - x1), f(y2 - y1)
     t0, t1 = f(0), f(1)
     for p, q in ((-dx, x1), (dx, f(w - x1)), (-dy, y1), (dy, f(h - y1))):
@@ -50,11 +52,11 @@ def clip_segment(x1, y1, x2, y2, w, h):
                 t1 = min(t1, t)
     if t0 > t1:
         return None
-    def clamp_to_box(x, y):  # new endpoints are clamped to the box (rounding can leave them an ulp out)
+    def clamp_to_box(x, y):  # every endpoint is clamped to the box (rounding can leave one out)
         return min(max(f(x), f(0)), w), min(max(f(y), f(0)), h)
 
-    s = clamp_to_box(x1 + dx * t0, y1 + dy * t0) if t0 > 0 else (x1, y1)
-    e = clamp_to_box(x1 + dx * t1, y1 + dy * t1) if t1 < 1 else (x2, y2)
+    s = clamp_to_box(x1 + dx * t0, y1 + dy * t0) if t0 > 0 else clamp_to_box(x1, y1)
+    e = clamp_to_box(x1 + dx * t1, y1 + dy * t1) if t1 < 1 else clamp_to_box(x2, y2)
     return [s[0], s[1], e[0], e[1]]
 
 

@@ -67,6 +67,13 @@ impl Segment {
             let half = Segment { start: self.start * 0.5, end: self.end * 0.5, score: self.score };
             return half.clipped(w * 0.5, h * 0.5).map(|c| Segment { start: c.start * 2.0, end: c.end * 2.0, ..c });
         }
+        // Both ends beyond one side of the box: outside, exactly (the parameters below round: one
+        // far endpoint to the left made a crossing at t = 1 of a segment left of the box all along;
+        // found by fuzzing).
+        let (least, most) = (self.start.min(self.end), self.start.max(self.end));
+        if most.x < 0.0 || most.y < 0.0 || least.x > w || least.y > h {
+            return None;
+        }
         let (mut t0, mut t1) = (0.0f32, 1.0f32);
         for (p, q) in [(-d.x, self.start.x), (d.x, w - self.start.x), (-d.y, self.start.y), (d.y, h - self.start.y)] {
             if p == 0.0 {
@@ -85,11 +92,11 @@ impl Segment {
         if t0 > t1 {
             return None;
         }
-        // Endpoints already inside keep their exact values; new ones are clamped to the box, which
-        // they can miss by rounding (an ulp for ordinary segments, far more near f32's limits).
+        // Every endpoint is clamped to the box, which rounding can make one miss (an ulp for
+        // ordinary segments, far more near f32's limits); one inside keeps its exact value.
         let (lo, hi) = (Vec2::ZERO, Vec2::new(w, h));
-        let start = if t0 > 0.0 { (self.start + d * t0).clamp(lo, hi) } else { self.start };
-        let end = if t1 < 1.0 { (self.start + d * t1).clamp(lo, hi) } else { self.end };
+        let start = if t0 > 0.0 { self.start + d * t0 } else { self.start }.clamp(lo, hi);
+        let end = if t1 < 1.0 { self.start + d * t1 } else { self.end }.clamp(lo, hi);
         Some(Segment { start, end, score: self.score })
     }
 }
@@ -118,6 +125,19 @@ mod tests {
         let d = Segment::new(-3e38, -3e38, 3e38, 3e38, 1.0).clipped(10.0, 10.0).unwrap();
         assert!(d.to_array().iter().all(|v| (0.0..=10.0).contains(v)), "{d:?}");
         assert!(Segment::new(-3e38, 20.0, 3e38, 20.0, 1.0).clipped(10.0, 10.0).is_none());
+    }
+
+    #[test]
+    fn clipping_a_segment_wholly_outside_gives_none_despite_rounding() {
+        // Found by fuzz/fuzz_targets/decode.rs: left of the box all along, but with its far start
+        // the crossing parameter rounded to 1, which kept it, its end outside the box.
+        let s = Segment::new(-421157000000.0, 1.6485294, -3.7019608, 0.0, 0.0);
+        assert_eq!(s.clipped(0.4627451, 0.69411767), None);
+        // a point inside stays
+        assert_eq!(
+            Segment::new(1.0, 1.0, 1.0, 1.0, 0.5).clipped(4.0, 4.0),
+            Some(Segment::new(1.0, 1.0, 1.0, 1.0, 0.5))
+        );
     }
 
     #[test]
