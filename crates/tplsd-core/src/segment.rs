@@ -67,9 +67,9 @@ impl Segment {
             let half = Segment { start: self.start * 0.5, end: self.end * 0.5, score: self.score };
             return half.clipped(w * 0.5, h * 0.5).map(|c| Segment { start: c.start * 2.0, end: c.end * 2.0, ..c });
         }
-        // Both ends beyond one side of the box: outside, exactly (the parameters below round: one
-        // far endpoint to the left made a crossing at t = 1 of a segment left of the box all along;
-        // found by fuzzing).
+        // Both ends beyond the same side of the box: nothing inside. Tested exactly here, because
+        // the parameters below round: with one endpoint far away, a segment left of the box all
+        // along met it at t = 1 (found by fuzzing).
         let (least, most) = (self.start.min(self.end), self.start.max(self.end));
         if most.x < 0.0 || most.y < 0.0 || least.x > w || least.y > h {
             return None;
@@ -130,7 +130,7 @@ mod tests {
     #[test]
     fn clipping_a_segment_wholly_outside_gives_none_despite_rounding() {
         // Found by fuzz/fuzz_targets/decode.rs: left of the box all along, but with its far start
-        // the crossing parameter rounded to 1, which kept it, its end outside the box.
+        // the crossing parameter rounded to 1, so the segment was kept with its end outside.
         let s = Segment::new(-421157000000.0, 1.6485294, -3.7019608, 0.0, 0.0);
         assert_eq!(s.clipped(0.4627451, 0.69411767), None);
         // a point inside stays
