@@ -220,21 +220,20 @@ def _rust_and_reference(root, disp, line, cfg):
 def _refinement_equals_reference(cfg, field, rng, shape, passes):
     """Ridged random maps of ``shape`` decoded with ``cfg``: Rust equal to the reference, and the
     refinement ``field`` moving some segments. Returns ``(root, line, disp)``, the segments and
-    the same decoding without ``field`` (as many segments only with ``clip=False``)."""
+    the same decoding without ``field``, both unclipped (clipping drops those moved out of the
+    image, so only unclipped do the two hold the same segments)."""
     root, line, disp = _ridged_maps(rng, *shape, passes, cfg.get("logits", False))
     (got, scores), (ref, ref_scores) = _rust_and_reference(root, disp, line, cfg)
-    plain, _ = tplsd.decode(root, disp, line, threshold=0.0, **_options(cfg, [field]))
     assert got.shape == ref.shape and len(got) > 20
     # float64 inside both (equal here to the last bit without logits, where the sigmoids may differ)
     np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0)
     np.testing.assert_array_max_ulp(scores, ref_scores, maxulp=2)  # two roundings of exp (logits)
-    # Unclipped, the refinement keeps every segment (clipping drops those it moves out of the image).
     refined, _ = tplsd.decode(root, disp, line, threshold=0.0, **dict(_options(cfg), clip=False))
     unrefined, _ = tplsd.decode(root, disp, line, threshold=0.0, **dict(_options(cfg, [field]), clip=False))
     assert refined.shape == unrefined.shape
     moved = np.abs(refined - unrefined).max(1) > 1e-3
     assert moved.sum() >= 5, f"{field} should move some segments on maps with ridges"
-    return (root, line, disp), got, plain
+    return (root, line, disp), refined, unrefined
 
 
 @pytest.mark.parametrize("cfg", [dict(snap_px=3.0), dict(snap_px=1.0, scale=(2.0, 1.5)), dict(snap_px=2.0, logits=True),

@@ -38,7 +38,10 @@ fuzz_target!(|data: &[u8]| {
     if let Ok(segs) = decode(&maps, &cfg) {
         for s in segs {
             assert!(s.start.is_finite() && s.end.is_finite() && s.score.is_finite(), "{s:?} from {cfg:?}");
-            assert!(!cfg.clip || (inside(s.start.x, s.start.y) && inside(s.end.x, s.end.y)), "{s:?} outside {bw} x {bh} from {cfg:?}");
+            assert!(
+                !cfg.clip || (inside(s.start.x, s.start.y) && inside(s.end.x, s.end.y)),
+                "{s:?} outside {bw} x {bh} from {cfg:?}"
+            );
         }
     }
 });

@@ -130,6 +130,11 @@ impl DetectorBuilder {
             ModelSource::File(p) => p.display().to_string(),
             ModelSource::Bytes(_) => "<model bytes>".to_string(),
         };
+        // A spec from the model's metadata is validated as it is parsed (`from_json`); one given in
+        // code here, before the model loads.
+        if let Some(spec) = &self.spec {
+            spec.validate().map_err(|e| e.context(&origin))?;
+        }
         let ctx = |e: ort::Error<_>| Error::Runtime(format!("{origin}: {e}"));
         let mut b = Session::builder(env).map_err(|e| Error::Runtime(format!("{origin}: {e}")))?;
         b = b.with_optimization_level(GraphOptimizationLevel::Level3).map_err(ctx)?;
@@ -242,7 +247,6 @@ impl Detector {
     }
 
     fn check(session: Session, spec: ModelSpec, origin: &str) -> Result<Detector> {
-        spec.validate().map_err(|e| e.context(origin))?;
         let input = match &spec.input_name {
             Some(name) => session.inputs().iter().find(|i| i.name() == name),
             None => session.inputs().first(),
