@@ -95,6 +95,26 @@ def test_clip_lines_drops_short_and_outside():
     assert idx.tolist() == [0, 3]
 
 
+def test_clip_lines_never_keeps_a_segment_wholly_outside():
+    # The segment the Rust decoder's fuzzing found (`Segment::clipped`): left of the box all along,
+    # with a far start that rounds a crossing parameter to 1. In float64, with the strict t1 > t0,
+    # it is dropped; so are random segments with both ends beyond one side, at every magnitude.
+    assert clip_lines(np.array([[-421157000000.0, 1.6485294, -3.7019608, 0.0]]), 0.4627451, 0.69411767).shape == (0, 4)
+    rng = np.random.default_rng(7)
+    n, w, h = 20000, 5.0, 3.0
+    mag = 10.0 ** rng.integers(-3, 13, (n, 4))
+    lines = rng.uniform(-1, 1, (n, 4)) * mag + np.array([w, h, w, h]) / 2
+    out, idx = clip_lines(lines, w, h, return_index=True)
+    x, y = lines[:, [0, 2]], lines[:, [1, 3]]
+    outside = (x < 0).all(1) | (x > w).all(1) | (y < 0).all(1) | (y > h).all(1)
+    assert outside.sum() > n // 4 and not outside[idx].any()
+    assert (out[:, [0, 2]] >= 0).all() and (out[:, [0, 2]] <= w).all()
+    assert (out[:, [1, 3]] >= 0).all() and (out[:, [1, 3]] <= h).all()
+    inside = ((x >= 0) & (x <= w)).all(1) & ((y >= 0) & (y <= h)).all(1)
+    assert inside.sum() > 50
+    np.testing.assert_array_equal(clip_lines(lines[inside], w, h), lines[inside])  # kept as they are
+
+
 def test_make_sample_passes_the_target_settings():
     image, lines = picture(120, 90)
     plain, along = make_sample(image, lines, 60), make_sample(image, lines, 60, None, {"along_radius": 1.0})
