@@ -75,11 +75,7 @@ bench:
 # stages, a blend of two of them, two more stages from the blend and the export, all in
 # python/tplsd/train/recipes/default.toml; run it again to resume. About 8.3 hours on 2 CPU cores (25
 # to 32 minutes of them labelling). It writes runs/default/model.onnx; copy it to
-# python/tplsd/models/default.onnx to ship it. The MALLOC_ settings keep glibc from returning and
-# re-faulting the large buffers of every step. Where Linux's transparent huge pages are `madvise`
-# (/sys/kernel/mm/transparent_hugepage/enabled), the buffers are still faulted in 4 KiB pages: a step of
-# 8 whole 352 x 352 inputs with M-LSD tiny teaching took 12 s here, and 6.6 s after `echo always` to
-# that file.
-MALLOC := MALLOC_TRIM_THRESHOLD_=68719476736 MALLOC_TOP_PAD_=1073741824
+# python/tplsd/models/default.onnx to ship it. On a CPU the trainer keeps glibc from returning and
+# re-faulting the large buffers of every step (`run.keep_memory`, README "Training").
 default-model:
-	$(MALLOC) tplsd train --recipe default --shared $(SHARED) --out runs/default
+	tplsd train --recipe default --shared $(SHARED) --out runs/default

@@ -4,6 +4,7 @@ processes) and ``tplsd export``."""
 import copy
 import json
 import os
+import platform
 import subprocess
 import sys
 
@@ -261,6 +262,37 @@ def test_the_direction_term_is_in_the_logged_loss(tmp_path):
     with pytest.raises(ValueError, match="loss.direction = -1: expected a weight of 0 or more"):
         train(small(1, "loss.direction=-1"), tmp_path / "b", progress=False)
     assert not (tmp_path / "b").exists()  # refused before anything was written
+
+
+def test_cpu_training_keeps_freed_memory_unless_told_not_to(tmp_path, monkeypatch):
+    import tplsd.train.trainer as T
+
+    calls = []
+    monkeypatch.setattr(T, "keep_freed_memory", lambda: calls.append(1) or True)
+    train(small(1, "run.device='cpu'"), tmp_path / "a", progress=False)
+    assert calls == [1]
+    train(small(1, "run.device='cpu'", "run.keep_memory=false"), tmp_path / "b", progress=False)
+    assert calls == [1]
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="keep_freed_memory sets glibc's malloc; no glibc here")
+def test_keep_freed_memory_keeps_a_large_freed_block_for_reuse():
+    """Without it, glibc returns a freed 256 MiB block to the system at once (to be faulted in again
+    by the next one); with it the block stays in the process. Each side in a process of its own: the
+    setting lasts for a process."""
+    code = """if True:
+        import resource, sys, numpy as np
+        from tplsd.train.trainer import keep_freed_memory
+        rss = lambda: int(open("/proc/self/statm").read().split()[1]) * resource.getpagesize()
+        if sys.argv[1] == "on":
+            assert keep_freed_memory()
+        a = np.ones(256 << 20, np.uint8)
+        before = rss()
+        del a
+        print(before - rss())"""
+    dropped = {side: int(subprocess.run([sys.executable, "-c", code, side], check=True, capture_output=True,
+                                        text=True).stdout.split()[-1]) for side in ("off", "on")}
+    assert dropped["off"] > 200 << 20 and dropped["on"] < 16 << 20, dropped
 
 
 def test_an_onnx_teacher_teaches_in_training(tmp_path, mlsd_dir):

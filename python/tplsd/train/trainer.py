@@ -17,6 +17,7 @@ The run directory gets:
 from __future__ import annotations
 
 import copy
+import ctypes
 import dataclasses
 import json
 from collections import Counter
@@ -88,8 +89,10 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
     # score_full > 0 sets each labelled line's root peak to min(1, score / score_full), the scores
     # of `tplsd label` (a teacher's confidence; lines without scores keep peak 1)
     "targets": {"sigma": 1.0, "window": 5, "along_radius": 0.0, "along_weight": 1.0, "score_full": 0.0},
+    # max_steps: stop (resumably) after N steps; keep_memory: on a CPU under Linux, glibc keeps freed
+    # memory for reuse (keep_freed_memory) instead of faulting each step's large buffers in again
     "run": {"seed": 0, "workers": 2, "threads": 0, "amp": True, "log_every": 20, "checkpoint_every": 200,
-            "val_every": 10, "device": "auto", "max_steps": 0},  # max_steps: stop (resumably) after N steps
+            "val_every": 10, "device": "auto", "max_steps": 0, "keep_memory": True},
     # validation decoding (tplsd.DecodeOptions); dedupe > 0 (map pixels) for models trained with
     # targets.along_radius > 0; [decode.refine] (tplsd.Refine) turns, moves, grows and pulls back
     # segments along the line map's ridge and merges those lying along a better one
@@ -425,6 +428,25 @@ def distill_batch(teacher, x: torch.Tensor, out: Dict[str, torch.Tensor], taught
     return distill_loss(out, t_maps, float(dist["min_score"]), float(dist["root"]), float(dist["disp"]))
 
 
+def keep_freed_memory() -> bool:
+    """Make glibc's malloc keep freed memory in the process for reuse, for the rest of the process:
+    no ``mmap`` for large blocks (``M_MMAP_MAX = 0``) and no trimming of the heap (``M_TRIM_THRESHOLD``,
+    with ``M_TOP_PAD`` 1 GiB). A CPU training step allocates and frees buffers of tens of megabytes;
+    by default each comes from a fresh ``mmap`` and is faulted in page by page again every step
+    (the default model's network at 352, batch 8, on 2 cores: 2.44 s per step, and 1.48 s with this;
+    ``benches/bench_train.py``). The process's resident memory then stays near its peak.
+    Returns False, changing nothing, where the C library is not glibc (macOS, Windows, musl)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_top_pad, m_mmap_max = -1, -2, -4  # <malloc.h>
+    return all(mallopt(key, value) == 1 for key, value in
+               ((m_mmap_max, 0), (m_trim_threshold, 2**31 - 1), (m_top_pad, 1 << 30)))
+
+
 def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] = None,
           progress: bool = True) -> Dict[str, Any]:
     """Train as ``cfg`` says, writing to ``out``; ``resume``: a checkpoint to continue from (its
@@ -454,6 +476,8 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
         torch.cuda.set_device(device)
     if world > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if cuda else "gloo")
+    if not cuda and run["keep_memory"]:
+        keep_freed_memory()
     if int(run["threads"]) > 0:
         torch.set_num_threads(int(run["threads"]))
     seed = int(run["seed"])
