@@ -273,6 +273,9 @@ def test_cpu_training_keeps_freed_memory_unless_told_not_to(tmp_path, monkeypatc
     assert calls == [1]
     train(small(1, "run.device='cpu'", "run.keep_memory=false"), tmp_path / "b", progress=False)
     assert calls == [1]
+    with pytest.raises(ValueError, match="run.keep_memory = 'no': expected true or false"):
+        train(small(1, "run.keep_memory='no'"), tmp_path / "c", progress=False)
+    assert not (tmp_path / "c").exists()  # refused before anything was written
 
 
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="keep_freed_memory sets glibc's malloc; no glibc here")

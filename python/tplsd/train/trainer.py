@@ -467,6 +467,8 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
         if not float(v) >= 0:
             raise ValueError(f"loss.{k} = {v!r}: expected a weight of 0 or more")
     run = cfg["run"]
+    if not isinstance(run["keep_memory"], bool):
+        raise ValueError(f"run.keep_memory = {run['keep_memory']!r}: expected true or false")
     want = run["device"]
     cuda = torch.cuda.is_available() and want in ("auto", "cuda")
     if want == "cuda" and not torch.cuda.is_available():
