@@ -10,8 +10,8 @@ Per variant (untrained weights; speed does not depend on them):
 - latency: the model exported to ONNX and run by ``tplsd.Detector`` (Rust preprocessing, ONNX
   Runtime on the CPU, its default threads), median of ``--runs`` after one warm-up;
 - training throughput: images per second of forward + backward + Adam step at ``--size``, batch
-  ``--train-batch``, on the CPU (the training-mode deformable convolution), median of 3 steps after
-  one warm-up.
+  ``--train-batch``, on the CPU (the training-mode deformable convolution), new random batches,
+  median of 3 steps after one warm-up.
 """
 
 from __future__ import annotations
@@ -55,17 +55,19 @@ def latency(model, size, runs):
     return statistics.median(ts) * 1e3
 
 
-def throughput(model, size, batch):
+def step_times(model, size, batch, steps):
+    """Seconds of each of ``steps`` training steps (forward, loss, backward, Adam) on random batches,
+    after one warm-up step; each batch is new, as a data loader's (made outside the timing)."""
     model.train()
     opt = torch.optim.Adam(model.parameters(), 1e-4)
     s = size // model.cfg.stride
-    x = torch.rand(batch, 3, size, size)
-    tg = {"root": torch.zeros(batch, s, s), "disp": torch.zeros(batch, 4, s, s),
-          "disp_mask": torch.zeros(batch, s, s), "line": torch.zeros(batch, s, s)}
-    tg["root"][:, s // 2, s // 2] = 1
-    tg["disp_mask"][:, s // 2, s // 2] = 1
     ts = []
-    for i in range(4):
+    for i in range(steps + 1):
+        x = torch.rand(batch, 3, size, size)
+        tg = {"root": torch.zeros(batch, s, s), "disp": torch.randn(batch, 4, s, s),
+              "disp_mask": torch.zeros(batch, s, s), "line": (torch.rand(batch, s, s) > 0.9).float()}
+        tg["root"][:, ::7, ::7] = 1
+        tg["disp_mask"][:, ::7, ::7] = 1
         t = time.perf_counter()
         loss = tplsd_loss(model(x), tg)["total"]
         opt.zero_grad()
@@ -73,7 +75,11 @@ def throughput(model, size, batch):
         opt.step()
         if i:
             ts.append(time.perf_counter() - t)
-    return batch / statistics.median(ts)
+    return ts
+
+
+def throughput(model, size, batch):
+    return batch / statistics.median(step_times(model, size, batch, 3))
 
 
 def main():

@@ -7,7 +7,7 @@ on a CPU: glibc then keeps the large buffers a step frees for the next step inst
 them to the system and faulting them in again. The setting lasts for a process, so each side runs
 in a process of its own, alternately (``--rounds`` each): forward, loss, backward and an Adam step
 of the variant (untrained; the default model's network by default, 16-channel deformable inputs)
-on random batches, the first step a warm-up. Prints the median seconds per step of each, their
+on random batches, the first step a warm-up (``bench_models.step_times``). Prints the median seconds per step of each, their
 ratio, and each process's peak resident memory. Linux with glibc only; elsewhere nothing changes.
 """
 
@@ -19,35 +19,19 @@ import resource
 import statistics
 import subprocess
 import sys
-import time
 
 
 def child(args) -> None:
     import torch
 
-    from tplsd.train.losses import tplsd_loss
+    from bench_models import step_times  # the same steps as bench_models.py's training throughput
     from tplsd.train.models import create_model
     from tplsd.train.trainer import keep_freed_memory
 
     applied = keep_freed_memory() if args.child == "on" else False
     torch.manual_seed(0)
-    model = create_model(args.variant, input_size=args.size, **json.loads(args.options)).train()
-    opt = torch.optim.Adam(model.parameters(), 1e-4)
-    s, b = args.size // model.cfg.stride, args.batch
-    times = []
-    for i in range(args.steps + 1):
-        x = torch.rand(b, 3, args.size, args.size)  # new inputs and targets every step, as a data loader's
-        tg = {"root": torch.zeros(b, s, s), "disp": torch.randn(b, 4, s, s), "disp_mask": torch.zeros(b, s, s),
-              "line": (torch.rand(b, s, s) > 0.9).float()}
-        tg["root"][:, ::7, ::7] = 1
-        tg["disp_mask"][:, ::7, ::7] = 1
-        t = time.perf_counter()
-        loss = tplsd_loss(model(x), tg)["total"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if i:
-            times.append(time.perf_counter() - t)
+    model = create_model(args.variant, input_size=args.size, **json.loads(args.options))
+    times = step_times(model, args.size, args.batch, args.steps)
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
     print(json.dumps({"applied": applied, "times": times, "peak_mib": peak_mib}))
 
