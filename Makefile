@@ -72,9 +72,9 @@ bench:
 	$(PYTHON) benches/bench_metrics.py
 
 # Remake the shipped default model (MODEL_CARD.md) from ../shared: teacher labels, seven training
-# stages, a blend of two of them, two more stages from the blend and the export, all in
-# python/tplsd/train/recipes/default.toml; run it again to resume. About 8.3 hours on 2 CPU cores (25
-# to 32 minutes of them labelling). It writes runs/default/model.onnx; copy it to
+# stages, a blend of two of them, two more stages from the blend, two more from there and their blend,
+# and the export, all in python/tplsd/train/recipes/default.toml; run it again to resume. About 9 hours
+# on 2 CPU cores (25 to 32 minutes of them labelling). It writes runs/default/model.onnx; copy it to
 # python/tplsd/models/default.onnx to ship it. On a CPU the trainer keeps glibc from returning and
 # re-faulting the large buffers of every step (`run.keep_memory`, README "Training").
 default-model:

@@ -19,8 +19,8 @@ DECODING = {"length_scale": 0.0, "dedupe": 0.0,
             "refine": {"align_px": 1.5, "snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
                        "merge_weight": pytest.approx(0.2)}}
 # The previous default model on the 49 images, measured in the same run as this one (MODEL_CARD.md): this model is
-# ahead of it on all three (44.88 / 46.45 / 0.7586).
-PREVIOUS = {"sAP10": 44.444, "LAP": 46.304, "FH": 0.75561}
+# ahead of it on all three (45.12 / 47.04 / 0.7600).
+PREVIOUS = {"sAP10": 44.882, "LAP": 46.448, "FH": 0.75858}
 
 
 def test_default_model_is_packaged_and_small():
@@ -32,7 +32,7 @@ def test_default_model_is_packaged_and_small():
     d = det.spec["decode"]
     assert {k: d[k] for k in DECODING} == DECODING  # MODEL_CARD.md, "Decoding"
     assert d["alpha"] == 0.0 and d["nms_kernel"] == 3  # chosen on the validation split
-    assert d["threshold"] == pytest.approx(0.925, abs=1e-3)  # the best sF10 on the validation split
+    assert d["threshold"] == pytest.approx(0.909, abs=1e-3)  # the best sF10 on the validation split
     assert sorted(q.name for q in p.parent.iterdir()) == ["default.onnx"]  # self-contained, nothing stale beside it
 
 
@@ -46,7 +46,7 @@ def test_detect_without_a_model_uses_the_default():
     full = tplsd.detect(EXAMPLES / "room.png", threshold=0.01)
     rep = M.evaluate([{"filename": "room.png", "lines": full.lines, "scores": full.scores}], example_gt(),
                      metrics=("sap",))
-    assert rep["sAP10"] > 58, rep["sAP10"]  # 61.5 when the model was made (the previous one: 62.1)
+    assert rep["sAP10"] > 58, rep["sAP10"]  # 63.6 when the model was made (the previous one: 61.5)
 
 
 def test_cli_detect_without_model(tmp_path, capsys):
@@ -84,7 +84,7 @@ def test_default_model_beats_lsd_and_the_previous_default_on_real_images(shared)
         rep[name] = {k: r[k] for k in ("sAP10", "LAP", "FH")}
     assert all(rep["ours"][k] > rep["lsd"][k] for k in ("sAP10", "LAP", "FH")), rep
     assert all(rep["ours"][k] > PREVIOUS[k] for k in ("sAP10", "LAP", "FH")), rep
-    band = {"sAP10": 44.7, "LAP": 46.35, "FH": 0.757}  # measured: 44.88 / 46.45 / 0.7586 (MODEL_CARD.md)
+    band = {"sAP10": 44.95, "LAP": 46.85, "FH": 0.7592}  # measured: 45.12 / 47.04 / 0.7600 (MODEL_CARD.md)
     assert all(rep["ours"][k] > band[k] for k in ("sAP10", "LAP", "FH")), rep
 
 

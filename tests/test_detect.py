@@ -72,6 +72,11 @@ def test_inputs_path_array_pil_agree(mlsd512, wireframe):
     assert len(gray) > 10
     rec = by_path.to_dict()
     assert set(rec) == {"filename", "width", "height", "lines", "scores"} and len(rec["lines"]) == len(by_path)
+    # the JSON reads back as the same float32 values: metrics on the file are the metrics on the detection
+    back = json.loads(json.dumps(rec))
+    np.testing.assert_array_equal(np.float32(back["lines"]), by_path.lines.astype(np.float32))
+    np.testing.assert_array_equal(np.float32(back["scores"]), by_path.scores.astype(np.float32))
+    assert by_path.lines.dtype == by_path.scores.dtype == np.float32
     assert by_path.points.shape == (len(by_path), 2, 2)
     overlay = by_path.draw()
     assert overlay.size == pil.size

@@ -319,7 +319,7 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     # each stage is a full config (the toy recipe above covers a stage started from the previous one)
     cfgs = [stage_config(r, k, Path("o")) for k in range(len(r["stage"]))]
     pth = str(Path(shared) / "models" / "mlsd" / "mlsd_tiny_512_fp32.pth")
-    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd"] * 10
+    assert [c["model"]["name"] for c in cfgs] == ["mobile-mlsd"] * 13
     assert cfgs[0]["model"]["encoder_init"] == pth and not cfgs[0]["distill"]["teacher"]
     # the second starts from the first (not from M-LSD's weights again), is taught by M-LSD tiny and
     # keeps the first's data and augmentation
@@ -365,9 +365,19 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
         {k: v for k, v in last.items() if k not in ("model", "targets", "run")}
     assert {k: v for k, v in soft["targets"].items() if k != "score_full"} == \
         {k: v for k, v in last["targets"].items() if k != "score_full"} and last["targets"]["score_full"] == 0.0
+    # the eleventh and twelfth go on from the tenth with the displacement loss at 8, 2 epochs each; the last is their mean
+    disp, more = cfgs[10], cfgs[11]
+    assert disp["model"]["init"] == str(Path("o") / "soft-roots" / "last.pt") and disp["loss"] == {**soft["loss"], "disp": 8.0}
+    assert more["model"]["init"] == str(Path("o") / "displacement" / "last.pt")
+    for c in (disp, more):
+        assert {k: v for k, v in c.items() if k not in ("model", "loss", "run")} == \
+            {k: v for k, v in soft.items() if k not in ("model", "loss", "run")}
+    assert more["loss"] == disp["loss"] and (more["optim"]["epochs"], more["optim"]["milestones"]) == (2, [1])
+    assert r["stage"][12] == {"name": "displacement-blend", "blend": {"displacement": 0.5, "displacement-more": 0.5}}
+    assert cfgs[12] == disp
     assert r["export"]["input_size"] == 352
     trained = [c for k, c in enumerate(cfgs) if "blend" not in r["stage"][k]]
-    assert len({c["run"]["seed"] for c in trained}) == len(trained) == 9  # each trained stage draws its own samples
+    assert len({c["run"]["seed"] for c in trained}) == len(trained) == 11  # each trained stage draws its own samples
     assert main(["train", "--recipe", "default", "--config", "tiny"]) == 2
 
 

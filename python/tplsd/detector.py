@@ -28,6 +28,12 @@ if TYPE_CHECKING:
 ImageLike = Union[str, "os.PathLike[str]", np.ndarray, "PILImage"]
 
 
+def _shortest(a: np.ndarray) -> np.ndarray:
+    """float64 values of the shortest decimals that round-trip ``a``'s float32 values (numpy's ``str``)."""
+    flat = np.asarray(a, dtype=np.float32).ravel()
+    return np.array([float(str(v)) for v in flat], dtype=np.float64)
+
+
 @dataclass
 class Detection:
     """The segments found in one image, in image pixels, best first."""
@@ -51,13 +57,15 @@ class Detection:
         return len(self.scores)
 
     def to_dict(self) -> Dict[str, Any]:
-        """The record ``tplsd detect --json`` writes and ``tplsd eval`` reads."""
+        """The record ``tplsd detect --json`` writes and ``tplsd eval`` reads. Each value is the shortest
+        decimal that reads back as the same float32, so that metrics on the file equal metrics on the
+        detection (rounding to fewer digits ties scores and moves LAP's matches)."""
         return {
             "filename": self.filename,
             "width": self.width,
             "height": self.height,
-            "lines": self.lines.astype(float).round(3).tolist(),
-            "scores": self.scores.astype(float).round(6).tolist(),
+            "lines": _shortest(self.lines).reshape(-1, 4).tolist(),
+            "scores": _shortest(self.scores).tolist(),
         }
 
     def to_json(self) -> str:

@@ -48,5 +48,5 @@ fn embedded_model_finds_the_example_scene_lines() {
     let sample = Sample { filename: "room.png", width: 480.0, height: 360.0, gt: &gt, pred: &pred, scores: &scores };
     let report = evaluate(&[sample], &EvalConfig::default()).unwrap();
     let sap10 = report.sap[&10].ap;
-    assert!(sap10 > 58.0, "sAP10 {sap10:.1} on the example scene (61.5 when the model was made)");
+    assert!(sap10 > 58.0, "sAP10 {sap10:.1} on the example scene (63.6 when the model was made)");
 }
