@@ -1,6 +1,6 @@
-//! Decoding speed: one image at 256, 320 and 512 map sizes (also with every refinement on:
-//! `refine` with align_px 1.5, snap_px 3, extend_min_line 0.5, trim_min_line 0.5 and merge_px 1.5), and a batch
-//! of 64 with rayon.
+//! Decoding speed: one image at 256, 320 and 512 map sizes (also with every refinement on the line map:
+//! `refine` with align_px 1.5, snap_px 3, extend_min_line 0.5, trim_min_line 0.5 and merge_px 1.5; and with
+//! `edge_px` 0.4 on an image twice the map's size, `edge`), and a batch of 64 with rayon.
 //! Maps mimic a model's output: mostly near zero, with a few thousand local peaks.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
@@ -44,6 +44,15 @@ fn bench(c: &mut Criterion) {
         };
         g.bench_with_input(BenchmarkId::new("single_refine", n), &m, |b, m| {
             b.iter(|| decode(black_box(m), &refine).unwrap())
+        });
+        // an image of steps and noise, twice the map's size
+        let image = Array2::from_shape_fn((2 * n, 2 * n), |(r, c)| {
+            (if (r / 7 + c / 11) % 2 == 0 { 60.0 } else { 180.0 }) + line[[r / 2, c / 2]] * 20.0
+        });
+        let with_image = m.clone().with_image(image.view()).unwrap();
+        let edge = DecodeConfig { scale: [2.0, 2.0], refine: Refine { edge_px: 0.4, ..Refine::OFF }, ..cfg.clone() };
+        g.bench_with_input(BenchmarkId::new("single_edge", n), &with_image, |b, m| {
+            b.iter(|| decode(black_box(m), &edge).unwrap())
         });
     }
     for n in [256, 320, 512] {

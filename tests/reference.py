@@ -110,6 +110,163 @@ def align(seg, line, half, span=0.4, along=9, across=7, max_turn_deg=15.0):
     return [np.float32(v) for v in (*(c - dirn * L / 2), *(c + dirn * L / 2))]
 
 
+def edge(seg, gray, reach, span=0.4, along=9, step=0.25, sigma=1.0, max_turn_deg=15.0):
+    """Segment [x1, y1, x2, y2] (image pixels, float32) turned and moved onto the edge of ``gray``
+    (pixel (c, r) the value at (c + 0.5, r + 0.5); bilinear, clamped to the border): at ``along``
+    points t over -span * L..span * L from the midpoint, the profile across the segment at
+    offsets o = (k - half - e) * step, k in 0..2 half + 2 e (half = reach / step rounded, at
+    least 1; e = ceil(3 sigma / step) + 1), is smoothed by a normalised Gaussian of ``sigma``
+    (2e - 1 taps) and differentiated (central differences); the derivatives at o within half steps
+    are multiplied by the sign of their sum over all points and clipped at 0; each point's first
+    highest value, when not at either end, gives a parabola peak (when it curves down), weight
+    value^2; a weighted least-squares line o = c + slope t through them puts the segment on it,
+    length kept. Unchanged when fewer than 3 points, no polarity, or a turn over max_turn_deg."""
+    a, b = np.array(seg[:2], np.float64), np.array(seg[2:], np.float64)
+    L = float(np.hypot(*(b - a)))
+    half = int(math.floor(reach / step + 0.5))  # offsets (j - half) * step: the reach rounded to the step
+    last = 2 * half
+    if not L > 0 or half < 1:
+        return seg
+    u = (b - a) / L
+    n = np.array([-u[1], u[0]])
+    m = (a + b) / 2
+    h, w = gray.shape
+
+    def value(p):
+        x, y = min(max(p[0] - 0.5, 0.0), w - 1.0), min(max(p[1] - 0.5, 0.0), h - 1.0)
+        x0, y0 = int(math.floor(x)), int(math.floor(y))
+        x1, y1 = min(x0 + 1, w - 1), min(y0 + 1, h - 1)
+        fx, fy = x - x0, y - y0
+        g = lambda r, c: float(gray[r, c])
+        return (1 - fy) * ((1 - fx) * g(y0, x0) + fx * g(y0, x1)) + fy * ((1 - fx) * g(y1, x0) + fx * g(y1, x1))
+
+    e = int(math.ceil(3 * sigma / step)) + 1
+    kernel = [math.exp(-0.5 * ((i - (e - 1)) * step / sigma) ** 2) for i in range(2 * e - 1)]
+    total = 0.0
+    for v in kernel:  # in order, as the decoder sums: near-equal peaks must rank the same
+        total += v
+    kernel = [v / total for v in kernel]
+    ts, grads = [], []
+    for i in range(along):
+        t = (2 * i / (along - 1) - 1) * span * L
+        prof = []
+        for k in range(last + 1 + 2 * e):
+            p = m + n * ((k - half - e) * step) + u * t
+            prof.append(value(p))
+        smooth = []  # smooth[i] at profile index i + e - 1
+        for i0 in range(len(prof) - len(kernel) + 1):
+            acc = 0.0
+            for kv, pv in zip(kernel, prof[i0:i0 + len(kernel)]):
+                acc += kv * pv
+            smooth.append(acc)
+        grads.append([(smooth[j + 2] - smooth[j]) / (2 * step) for j in range(last + 1)])
+        ts.append(t)
+    G = np.array(grads)
+    total = 0.0
+    for v in G.ravel():  # in order, as the decoder sums
+        total += v
+    if not abs(total) > 0:
+        return seg
+    G = np.maximum(G * np.sign(total), 0.0)
+    T, O, W = [], [], []
+    for t, g in zip(ts, G):
+        j = int(np.argmax(g))
+        if j == 0 or j == last:
+            continue
+        y0, y1, y2 = g[j - 1], g[j], g[j + 1]
+        den = y0 - 2 * y1 + y2
+        if not den < 0:
+            continue
+        T.append(t)
+        O.append((j - half) * step + 0.5 * (y0 - y2) / den * step)
+        W.append(y1 * y1)
+    if len(T) < 3:
+        return seg
+    T, O, W = map(np.array, (T, O, W))
+    sw, st, stt, so, sto = W.sum(), (W * T).sum(), (W * T * T).sum(), (W * O).sum(), (W * T * O).sum()
+    det = sw * stt - st * st
+    if not (sw > 0 and det > 1e-9):
+        return seg
+    slope = (sw * sto - st * so) / det
+    c = (so - slope * st) / sw
+    turn = math.atan(slope)
+    if not abs(turn) <= math.radians(max_turn_deg):
+        return seg
+    d = u * math.cos(turn) + n * math.sin(turn)
+    mid = m + n * c
+    return [np.float32(v) for v in (*(mid - d * L / 2), *(mid + d * L / 2))]
+
+
+def _gray_at(gray, p):
+    """``gray`` at point p (pixel (c, r) the value at (c + 0.5, r + 0.5)), bilinear, clamped to the border."""
+    h, w = gray.shape
+    x, y = min(max(p[0] - 0.5, 0.0), w - 1.0), min(max(p[1] - 0.5, 0.0), h - 1.0)
+    x0, y0 = int(math.floor(x)), int(math.floor(y))
+    x1, y1 = min(x0 + 1, w - 1), min(y0 + 1, h - 1)
+    fx, fy = x - x0, y - y0
+    g = lambda r, c: float(gray[r, c])
+    return (1 - fy) * ((1 - fx) * g(y0, x0) + fx * g(y0, x1)) + fy * ((1 - fx) * g(y1, x0) + fx * g(y1, x1))
+
+
+def edge_extend(seg, gray, reach, step=0.5, share=0.5, sigma=1.0, profile_step=0.5, span=0.4, along=9):
+    """Segment [x1, y1, x2, y2] (image pixels, float32) with each end grown straight on while the
+    edge of ``gray`` continues. Strength at a point: the derivative across the segment, the sum of
+    weights o * exp(-o^2 / 2 sigma^2) (o = k * profile_step, |k| <= 3 sigma / profile_step,
+    scaled so that a unit ramp gives 1) times the image at the point + o * normal; times the sign
+    of its sum over ``along`` points over -span * L..span * L, clipped at 0. Level: share x the
+    median of those points' strengths. For each end, at s = (k - half) * step outward (half =
+    reach / step rounded, at least 1), k = 0, 1, ...: unchanged when the strength at k = 0 is under
+    the level; else the end moves to the linear crossing of the level between the last point at
+    or above it and the first under it (at least 0), or to half * step when none falls under."""
+    a, b = np.array(seg[:2], np.float64), np.array(seg[2:], np.float64)
+    L = float(np.hypot(*(b - a)))
+    half = int(math.floor(reach / step + 0.5))
+    if not L > 0 or half < 1:
+        return seg
+    u = (b - a) / L
+    n = np.array([-u[1], u[0]])
+    m = (a + b) / 2
+    e = int(math.floor(3 * sigma / profile_step + 0.5))
+    weights = [k * profile_step * math.exp(-0.5 * (k * profile_step / sigma) ** 2) for k in range(-e, e + 1)]
+    norm = 0.0
+    for k, v in zip(range(-e, e + 1), weights):
+        norm += v * k * profile_step
+    weights = [v / norm for v in weights]
+
+    def deriv(p):
+        acc = 0.0
+        for k, wt in zip(range(-e, e + 1), weights):
+            acc += wt * _gray_at(gray, p + n * (k * profile_step))
+        return acc
+
+    inside = [deriv(m + u * ((2 * i / (along - 1) - 1) * span * L)) for i in range(along)]
+    total = 0.0
+    for v in inside:
+        total += v
+    if not abs(total) > 0:
+        return seg
+    sign = 1.0 if total > 0 else -1.0
+    level = share * sorted(max(v * sign, 0.0) for v in inside)[along // 2]
+    if not level > 0:
+        return seg
+
+    def grown(end, out):
+        strength = lambda k: max(deriv(end + out * ((k - half) * step)) * sign, 0.0)
+        before = strength(0)
+        if before < level:
+            return end
+        for k in range(1, 2 * half + 1):
+            now = strength(k)
+            if now < level:
+                s = (k - 1 - half) * step + step * (before - level) / (before - now)
+                return end + out * max(s, 0.0)
+            before = now
+        return end + out * (half * step)
+
+    p, q = grown(a, -u), grown(b, u)
+    return [np.float32(v) for v in (*p, *q)]
+
+
 def snap(seg, line, reach, step=0.25, margin=0.15):
     """Segment [x1, y1, x2, y2] (map pixels, float32) moved sideways onto the ridge of the line map
     (probabilities): at k = max(6, floor(L / 2)) points along its middle 1 - 2 * margin, the offset
@@ -249,8 +406,10 @@ def merge(segs, tol, weight, angle_deg=3.0):
 
 def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold=0.25, top_k=None,
            min_length=0.0, length_scale=0.0, align_half=0.0, snap_reach=0.0, extend_tau=0.0, trim_tau=0.0, merge_tol=0.0,
-           merge_weight=0.2, scale=(1.0, 1.0), clip=True, canonical=True, nms=nms_keep):
-    """TP-LSD / M-LSD decoding, step by step."""
+           merge_weight=0.2, scale=(1.0, 1.0), clip=True, canonical=True, nms=nms_keep, edge_reach=0.0,
+           edge_extend_reach=0.0, gray=None):
+    """TP-LSD / M-LSD decoding, step by step (``edge_reach`` and ``edge_extend_reach``: refine.edge_px
+    and refine.edge_extend_px, with ``gray`` the image's mean of red, green and blue)."""
     root = root.astype(np.float32)
     f = sigmoid if logits else (lambda a: a.astype(np.float32))
     score = f(root)
@@ -297,6 +456,12 @@ def decode(root, disp_chw, line=None, *, alpha=0.5, logits=False, k=5, threshold
     sx, sy = np.float32(scale[0]), np.float32(scale[1])
     for m, score in segs:
         seg = [m[0] * sx, m[1] * sy, m[2] * sx, m[3] * sy]
+        length = float(np.hypot(np.float32(m[2] - m[0]), np.float32(m[3] - m[1])))
+        ux, uy = ((float(m[2]) - float(m[0])) / length, (float(m[3]) - float(m[1])) / length) if length > 0 else (1, 0)
+        if edge_reach > 0 and length >= 2:
+            seg = edge(seg, gray, min(edge_reach, 4.0) * math.hypot(-uy * float(sx), ux * float(sy)))
+        if edge_extend_reach > 0 and length >= 2:
+            seg = edge_extend(seg, gray, min(edge_extend_reach, 4.0) * math.hypot(ux * float(sx), uy * float(sy)))
         if clip:
             seg = clip_segment(*seg, np.float32(w) * sx, np.float32(h) * sy)
             if seg is None:  # no part of it in the image

@@ -195,7 +195,7 @@ def _ridged_maps(rng, h, w, passes, logits=False):
     return (root * 8 - 4, line * 8 - 4, disp) if logits else (root, line, disp)
 
 
-REFINE = ("align_px", "snap_px", "extend_min_line", "trim_min_line", "merge_px", "merge_weight")
+REFINE = ("align_px", "snap_px", "extend_min_line", "trim_min_line", "merge_px", "merge_weight", "edge_px", "edge_extend_px")
 
 
 def _options(cfg, without=()):
@@ -534,3 +534,107 @@ def test_options_take_numpy_values_and_python_numbers_for_their_types():
         np.testing.assert_array_equal(got[0], want[0])
         np.testing.assert_array_equal(got[1], want[1])
     assert tplsd.decode(root, disp, scale=2)[0].tolist() == [[2.0, 8.0, 10.0, 8.0]]
+
+
+def _edgy_image(rng, h, w):
+    """A gray image (uint8, RGB) of random straight edges: sums of smoothed steps across random lines."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64) + 0.5  # pixel centres
+    img = np.zeros((h, w))
+    for _ in range(12):
+        a = rng.uniform(0, np.pi)
+        c = rng.uniform(0, w) * np.cos(a) + rng.uniform(0, h) * np.sin(a)
+        img += rng.uniform(-60, 60) / (1 + np.exp(-(xx * np.cos(a) + yy * np.sin(a) - c) / 0.7))
+    img = np.clip(img - img.min() + rng.normal(0, 2, (h, w)), 0, 255)
+    rgb = np.stack([img, img * 0.9, img * 0.8], 2)
+    return np.round(rgb).astype(np.uint8)
+
+
+@pytest.mark.parametrize("cfg", [dict(edge_px=0.4, scale=4.0), dict(edge_px=1.0, scale=(3.0, 2.5)),
+                                 dict(edge_px=0.6, align_px=1.5, scale=2.0, clip=False, canonical_order=False),
+                                 dict(edge_px=9.0, scale=3.0),  # a reach over 4 acts as 4
+                                 dict(edge_extend_px=1.5, scale=4.0), dict(edge_extend_px=9.0, scale=(3.0, 2.5)),
+                                 dict(edge_px=0.4, edge_extend_px=1.5, scale=3.0, clip=False)])
+@pytest.mark.parametrize("seed", range(3))
+def test_edge_equals_reference_on_random_maps_and_images(cfg, seed):
+    from reference import edge  # noqa: F401 (the reference decode calls it)
+
+    rng = np.random.default_rng(300 + seed)
+    h, w = [(32, 32), (20, 45), (48, 24)][seed]
+    root, line, disp = _ridged_maps(rng, h, w, seed % 3 + 1)
+    disp = disp / 2  # segments mostly inside the image
+    s = cfg["scale"] if isinstance(cfg["scale"], tuple) else (cfg["scale"], cfg["scale"])
+    image = _edgy_image(rng, int(round(h * s[1])), int(round(w * s[0])))
+    c = image.astype(np.float32)
+    gray = (c[..., 0] + c[..., 1] + c[..., 2]) / np.float32(3)  # as tplsd's gray, in float32
+    opts = _options(cfg)
+    got, scores = tplsd.decode(root, disp, line, threshold=0.0, image=image, **opts)
+    kw = _ref_kwargs(_options(cfg, REFINE))
+    ref, ref_scores = ref_decode(root, disp, line, align_half=cfg.get("align_px", 0.0), edge_reach=cfg.get("edge_px", 0.0),
+                                 edge_extend_reach=cfg.get("edge_extend_px", 0.0), gray=gray, **{**kw, "threshold": 0.0})
+    assert got.shape == ref.shape and len(got) > 20
+    np.testing.assert_allclose(got, ref, atol=2e-3, rtol=0)
+    np.testing.assert_array_equal(scores, ref_scores)  # it moves segments, never scores
+    # unclipped, both hold the same segments (clipping drops those moved out of the image)
+    after, _ = tplsd.decode(root, disp, line, threshold=0.0, image=image, **dict(opts, clip=False))
+    before, _ = tplsd.decode(root, disp, line, threshold=0.0,
+                             **dict(_options(cfg, ["edge_px", "edge_extend_px"]), clip=False))
+    # random segments seldom lie along an edge for the extension to follow
+    assert before.shape == after.shape and (np.abs(after - before).max(1) > 1e-2).sum() >= (5 if "edge_px" in cfg else 1)
+
+
+def test_edge_turns_a_segment_onto_a_tilted_step_edge_at_full_resolution():
+    # a dark-to-light step along y = 61.3 + 0.04 (x - 96) in a 192 x 128 image; maps at a quarter of it
+    yy, xx = np.mgrid[0:128, 0:192].astype(np.float64) + 0.5
+    step = 1 / (1 + np.exp(-(yy - (61.3 + 0.04 * (xx - 96))) / 0.8))
+    image = np.round(40 + 160 * step).astype(np.uint8)
+    root = np.zeros((32, 48), np.float32)
+    root[15, 24] = 0.9
+    disp = np.zeros((4, 32, 48), np.float32)
+    disp[:, 15, 24] = [-8, 0.3, 8, 0.3]  # (64, 61.2) - (128, 61.2) in the image: level, off the edge
+    plain, _ = tplsd.decode(root, disp, alpha=0.0, scale=4.0)
+    assert plain.tolist() == [[64.0, pytest.approx(61.2), 128.0, pytest.approx(61.2)]]
+    (x1, y1, x2, y2), = tplsd.decode(root, disp, alpha=0.0, scale=4.0, image=image, refine={"edge_px": 0.4})[0].tolist()
+    assert abs((y2 - y1) / (x2 - x1) - 0.04) < 0.004  # the edge's slope
+    assert abs((y1 + y2) / 2 - 61.3) < 0.05  # on the edge at the midpoint (x = 96)
+    assert abs(np.hypot(x2 - x1, y2 - y1) - 64) < 1e-3  # the same length
+    # the same edge light-to-dark: the polarity is the segment's own, and it finds the edge too
+    flipped = tplsd.decode(root, disp, alpha=0.0, scale=4.0, image=255 - image, refine={"edge_px": 0.4})[0]
+    np.testing.assert_allclose(flipped, [[x1, y1, x2, y2]], atol=1e-3)
+    # a flat image has no edge: the segment stays
+    flat = np.full((128, 192), 90, np.uint8)
+    assert tplsd.decode(root, disp, alpha=0.0, scale=4.0, image=flat, refine={"edge_px": 0.4})[0].tolist() == \
+        plain.tolist()
+
+
+def test_edge_extend_grows_ends_along_the_images_edge_to_where_it_ends():
+    # a dark-to-light step along y = 61.3 for 40 <= x <= 150 (flat beyond) in a 192 x 128 image
+    yy, xx = np.mgrid[0:128, 0:192].astype(np.float64) + 0.5
+    inside = 1 / (1 + np.exp(-(xx - 40) / 0.5)) / (1 + np.exp((xx - 150) / 0.5))
+    image = np.round(90 + 100 * inside / (1 + np.exp(-(yy - 61.3) / 0.8))).astype(np.uint8)
+    root = np.zeros((32, 48), np.float32)
+    root[15, 24] = 0.9
+    disp = np.zeros((4, 32, 48), np.float32)
+    disp[:, 15, 24] = [-12, 0.325, 12.5, 0.325]  # (48, 61.3) - (146, 61.3): short of the edge's ends (40 and 150)
+    at = lambda px: tplsd.decode(root, disp, alpha=0.0, scale=4.0, image=image, refine={"edge_extend_px": px})[0]
+    (x1, y1, x2, y2), = at(4.0).tolist()
+    assert abs(x1 - 40) < 1.0 and abs(x2 - 150) < 1.0, (x1, x2)  # to the edge's ends
+    assert y1 == y2 == pytest.approx(61.3, abs=1e-4)  # straight on
+    (x1, _, x2, _), = at(1.0).tolist()  # at most 1 map pixel (4 image pixels) each way
+    assert x1 == pytest.approx(44.0, abs=1e-3) and x2 == pytest.approx(150.0, abs=1.0)
+    # past the edge's ends, nothing moves inward
+    disp[:, 15, 24] = [-16, 0.325, 15, 0.325]  # (32, 61.3) - (156, 61.3)
+    assert at(4.0).tolist() == [[32.0, pytest.approx(61.3), 156.0, pytest.approx(61.3)]]
+
+
+def test_edge_needs_the_image_and_a_valid_reach():
+    root, line, disp = random_maps(np.random.default_rng(5), 16, 16)
+    with pytest.raises(tplsd.InvalidValueError, match="refine.edge_px = 0.4 needs the image"):
+        tplsd.decode(root, disp, line, refine={"edge_px": 0.4})
+    with pytest.raises(tplsd.InvalidValueError, match="refine.edge_px"):
+        tplsd.decode(root, disp, line, refine={"edge_px": -1.0}, image=np.zeros((16, 16), np.uint8))
+    with pytest.raises(tplsd.ShapeError, match="image array has shape"):
+        tplsd.decode(root, disp, line, refine={"edge_px": 0.4}, image=np.zeros((16, 16, 7), np.uint8))
+    with pytest.raises(tplsd.InvalidValueError, match="needs the image"):
+        tplsd.decode_batch(root[None], disp[None], line[None], refine={"edge_px": 0.4})
+    with pytest.raises(tplsd.InvalidValueError, match="refine.edge_extend_px = 1.5 needs the image"):
+        tplsd.decode(root, disp, line, refine={"edge_extend_px": 1.5})

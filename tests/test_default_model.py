@@ -14,13 +14,15 @@ import tplsd.metrics as M
 from tplsd.cli import main
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
-# no length_scale, no dedupe; of the refinements only align_px 1.5 (merge_weight 0.2, unused)
+# no length_scale, no dedupe; of the refinements align_px 1.5 on the line map, then edge_px 0.4 and edge_extend_px 1.5
+# on the image (merge_weight 0.2, unused)
 DECODING = {"length_scale": 0.0, "dedupe": 0.0,
             "refine": {"align_px": 1.5, "snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
-                       "merge_weight": pytest.approx(0.2)}}
+                       "merge_weight": pytest.approx(0.2), "edge_px": pytest.approx(0.4),
+                       "edge_extend_px": pytest.approx(1.5)}}
 # The previous default model on the 49 images, measured in the same run as this one (MODEL_CARD.md): this model is
-# ahead of it on all three (45.12 / 47.04 / 0.7600).
-PREVIOUS = {"sAP10": 44.882, "LAP": 46.448, "FH": 0.75858}
+# ahead of it on all three (46.37 / 51.50 / 0.7645).
+PREVIOUS = {"sAP10": 45.121, "LAP": 47.044, "FH": 0.75999}
 
 
 def test_default_model_is_packaged_and_small():
@@ -46,7 +48,7 @@ def test_detect_without_a_model_uses_the_default():
     full = tplsd.detect(EXAMPLES / "room.png", threshold=0.01)
     rep = M.evaluate([{"filename": "room.png", "lines": full.lines, "scores": full.scores}], example_gt(),
                      metrics=("sap",))
-    assert rep["sAP10"] > 58, rep["sAP10"]  # 63.6 when the model was made (the previous one: 61.5)
+    assert rep["sAP10"] > 58, rep["sAP10"]  # 61.4 when the model was made (the previous one: 63.6)
 
 
 def test_cli_detect_without_model(tmp_path, capsys):
@@ -84,7 +86,7 @@ def test_default_model_beats_lsd_and_the_previous_default_on_real_images(shared)
         rep[name] = {k: r[k] for k in ("sAP10", "LAP", "FH")}
     assert all(rep["ours"][k] > rep["lsd"][k] for k in ("sAP10", "LAP", "FH")), rep
     assert all(rep["ours"][k] > PREVIOUS[k] for k in ("sAP10", "LAP", "FH")), rep
-    band = {"sAP10": 44.95, "LAP": 46.85, "FH": 0.7592}  # measured: 45.12 / 47.04 / 0.7600 (MODEL_CARD.md)
+    band = {"sAP10": 46.15, "LAP": 51.25, "FH": 0.7637}  # measured: 46.37 / 51.50 / 0.7645 (MODEL_CARD.md)
     assert all(rep["ours"][k] > band[k] for k in ("sAP10", "LAP", "FH")), rep
 
 
@@ -129,3 +131,37 @@ def test_refinements_on_the_default_models_maps_equal_the_reference(shared):
             np.testing.assert_array_equal(scores, ref_scores)
             changed = np.abs(got - plain).max(1) > 1e-3
             assert changed.mean() > 0.3, (path, align, snap, extend, trim, changed.mean())
+
+
+def test_edge_refinement_on_the_default_models_maps_equals_the_reference(shared):
+    """Rust's refine.edge_px against the plain reference on real maps and their real images (the
+    packaged model on the example scene and two Wireframe images), and the Detector passing the
+    image it detects in to the decoder."""
+    import numpy as np
+    from PIL import Image
+    from reference import decode as ref_decode
+
+    det = tplsd.Detector(tplsd.default_model_path())
+    images = [EXAMPLES / "room.png"] + [shared / "data" / "wireframe" / "images" / n
+                                        for n in sorted(p.name for p in (shared / "data" / "wireframe" / "images").iterdir())[:2]]
+    for path in images:
+        image = np.asarray(Image.open(path).convert("RGB"))
+        o = det.run(image)
+        root, disp, line = o["root"][0, 0], o["disp"][0], o["line"][0, 0]
+        scale = (image.shape[1] / root.shape[1], image.shape[0] / root.shape[0])
+        c = image.astype(np.float32)
+        gray = (c[..., 0] + c[..., 1] + c[..., 2]) / np.float32(3)
+        opts = dict(threshold=0.01, alpha=0.0, nms_kernel=3, scale=scale)
+        plain, _ = tplsd.decode(root, disp, line, **opts, refine={"align_px": 1.5})
+        got, scores = tplsd.decode(root, disp, line, **opts, refine={"align_px": 1.5, "edge_px": 0.4}, image=image)
+        ref, ref_scores = ref_decode(root, disp, line, threshold=0.01, alpha=0.0, k=3, scale=scale, align_half=1.5,
+                                     edge_reach=0.4, gray=gray)
+        np.testing.assert_allclose(got, ref, atol=2e-3, rtol=0, err_msg=str(path))
+        np.testing.assert_array_equal(scores, ref_scores)
+        assert (np.abs(got - plain).max(1) > 1e-2).mean() > 0.3, path
+        # the Detector refines on the image it was given, as decode(..., image=) does
+        r = det.detect(path, threshold=0.01, refine={"edge_px": 0.4})
+        spec = {**det.spec["decode"], "threshold": 0.01, "scale": scale}
+        same, _ = tplsd.decode(root, disp, line, **{**spec, "refine": {**spec["refine"], "edge_px": 0.4}}, image=image)
+        np.testing.assert_array_equal(r.lines, same)
+

@@ -376,6 +376,7 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     assert r["stage"][12] == {"name": "displacement-blend", "blend": {"displacement": 0.5, "displacement-more": 0.5}}
     assert cfgs[12] == disp
     assert r["export"]["input_size"] == 352
+    assert r["export"]["decode"]["refine"] == {"align_px": 1.5, "edge_px": 0.4, "edge_extend_px": 1.5}
     trained = [c for k, c in enumerate(cfgs) if "blend" not in r["stage"][k]]
     assert len({c["run"]["seed"] for c in trained}) == len(trained) == 11  # each trained stage draws its own samples
     assert main(["train", "--recipe", "default", "--config", "tiny"]) == 2

@@ -613,13 +613,14 @@ def test_cli_train_and_export(tmp_path, capsys):
     assert max(float(np.abs(o[k].numpy() - r[k]).max()) for k in ("root", "disp", "line")) < 1e-4
     assert main(["export", str(out / "last.pt"), str(tmp_path / "c.onnx"), "--calibrate", "--dedupe", "1.5",
                  "--length-scale", "2", "--snap-px", "3", "--extend-min-line", "0.5", "--trim-min-line", "0.5",
-                 "--merge-px", "2", "--align-px", "1.5"]) == 0
+                 "--merge-px", "2", "--align-px", "1.5", "--edge-px", "0.4", "--edge-extend-px", "1.5"]) == 0
     d = tplsd.Detector(tmp_path / "c.onnx").spec["decode"]
     assert 0 < d["threshold"] < 1 and "calibrated threshold" in capsys.readouterr().err
     assert d["dedupe"] == 1.5 and d["length_scale"] == 2.0
     # the flags given, and the rest of the group at its default
     assert d["refine"] == {"align_px": 1.5, "snap_px": 3.0, "extend_min_line": 0.5, "trim_min_line": 0.5,
-                           "merge_px": 2.0, "merge_weight": pytest.approx(0.2)}
+                           "merge_px": 2.0, "merge_weight": pytest.approx(0.2), "edge_px": pytest.approx(0.4),
+                           "edge_extend_px": 1.5}
     # A checkpoint written before the targets, decode.dedupe and decode.length_scale existed still
     # loads; so does one whose [decode] names the refinements as they were named before they were grouped.
     ck = torch.load(out / "last.pt", weights_only=False)
@@ -632,7 +633,7 @@ def test_cli_train_and_export(tmp_path, capsys):
     torch.save(ck, tmp_path / "old-names.pt")
     _, cfg = load_checkpoint(tmp_path / "old-names.pt")
     assert cfg["decode"]["refine"] == {"align_px": 0.0, "snap_px": 3.0, "extend_min_line": 0.5, "trim_min_line": 0.25,
-                                       "merge_px": 2.0, "merge_weight": 0.3}
+                                       "merge_px": 2.0, "merge_weight": 0.3, "edge_px": 0.0, "edge_extend_px": 0.0}
     # errors name the problem
     assert main(["train", "--config", "nope"]) == 2
     assert "neither a file nor a bundled config" in capsys.readouterr().err

@@ -38,7 +38,8 @@ ZOOM = (1.6, 3.0)
 FH_THRESHOLDS = [round(0.01 * i, 2) for i in range(1, 100)]
 # "raw": what the spec does after the peaks are found and scored is turned off; how they are found
 # and scored (PEAKS: PFM's alpha, NMS, top-K, the length filter and length_scale) is the spec's in both decodings.
-RAW = {"dedupe": 0.0, "refine": {"align_px": 0.0, "snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0}}
+RAW = {"dedupe": 0.0, "refine": {"align_px": 0.0, "snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
+                                 "edge_px": 0.0, "edge_extend_px": 0.0}}
 PEAKS = ("alpha", "nms_kernel", "top_k", "min_length", "length_scale")
 
 

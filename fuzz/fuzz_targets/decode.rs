@@ -1,5 +1,6 @@
-//! decode(): random map shapes, values and decoder settings give segments or an error, never a
-//! panic, and the segments are finite (and, when clipped, inside the image).
+//! decode(): random map shapes, values and decoder settings (the image refinements with a random
+//! image) give segments or an error, never a panic, and the segments are finite (and, when
+//! clipped, inside the image).
 #![no_main]
 use libfuzzer_sys::fuzz_target;
 use tplsd_core::ndarray::{Array2, Array3};
@@ -32,7 +33,17 @@ fuzz_target!(|data: &[u8]| {
     let root = Array2::from_shape_fn((h, w), |_| b.value());
     let disp = Array3::from_shape_fn((4, h, w), |_| b.value());
     let line = Array2::from_shape_fn((h, w), |_| b.value());
-    let Ok(maps) = Maps::new(root.view(), disp.view(), with_line.then(|| line.view())) else { return };
+    let Ok(mut maps) = Maps::new(root.view(), disp.view(), with_line.then(|| line.view())) else { return };
+    // read last, so that the corpus written before them keeps its meaning for the fields above
+    cfg.refine.edge_px = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
+    cfg.refine.edge_extend_px = if b.u8() % 3 == 0 { b.value() } else { 0.0 };
+    let (ih, iw) = (b.u8() as usize % 64, b.u8() as usize % 64);
+    let image = Array2::from_shape_fn((ih, iw), |_| b.value());
+    if b.u8() % 4 != 0
+        && let Ok(m) = maps.clone().with_image(image.view())
+    {
+        maps = m; // an image with no pixels is an error, and the maps go on without one
+    }
     let (bw, bh) = (w as f32 * cfg.scale[0], h as f32 * cfg.scale[1]);
     let inside = |x: f32, y: f32| (0.0..=bw).contains(&x) && (0.0..=bh).contains(&y);
     if let Ok(segs) = decode(&maps, &cfg) {

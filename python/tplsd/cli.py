@@ -48,6 +48,10 @@ _REFINE_FLAGS = (
     ("merge_px", "D", "merge segments lying along a better one (ends within D map pixels of it or of its line), "
                       "which grows to cover both and ranks higher", "0 = off"),
     ("merge_weight", "W", "how much each merged segment raises the score, in [0, 1]", "0.2"),
+    ("edge_px", "D", "then turn and move segments onto the image's own edge within D map pixels of them, "
+                     "at full resolution", "0 = off"),
+    ("edge_extend_px", "D", "then grow segment ends along the image's edge while it continues, at most D map pixels",
+     "0 = off"),
 )
 
 

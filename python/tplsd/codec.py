@@ -28,7 +28,7 @@ class Refine(TypedDict, total=False):
     """The refinements (``DecodeOptions.refine``), in the order they run; each is off at 0, and a
     group given in part keeps the spec's other values. ``_px`` are map pixels, ``_min_line``
     line-map values (probabilities in [0, 1]). ``align_px``, ``snap_px``, ``extend_min_line`` and
-    ``trim_min_line`` need ``line``.
+    ``trim_min_line`` need ``line``; ``edge_px`` and ``edge_extend_px`` need the image.
 
     - ``align_px`` turn and move each segment onto the principal axis of the line map in a band
       this many map pixels either side of its middle 80% (the axis of the samples' second moments,
@@ -52,6 +52,19 @@ class Refine(TypedDict, total=False):
     - ``merge_weight`` how much a merged segment raises the score ``s`` of the one it joins:
       ``1 - (1 - s) * prod(1 - merge_weight * s_i)`` over the joined scores ``s_i``, read as
       probabilities (in [0, 1]; 0.2; 0 merges without changing scores)
+    - ``edge_px`` then, in image pixels, turn and move each segment onto the image's own edge at
+      full resolution, at most this many map pixels either side of it (at 9 points over its
+      middle 80%, the strongest derivative of the segment's polarity in the gray profile across
+      it, smoothed by a Gaussian of 1 image pixel; a weighted straight-line fit; the length is
+      kept; segments shorter than 2 map pixels, fits from under 3 points and turns over 15 degrees
+      are left as they are; a reach over 4 acts as 4). Needs the image: :class:`Detector` passes
+      it, :func:`decode` takes it as ``image``
+    - ``edge_extend_px`` then grow each end straight on, at most this many map pixels, while the
+      image's edge continues: the derivative across the segment (a derivative of Gaussian of 1
+      image pixel, of the segment's polarity), followed outward from this far inside the end in
+      half-pixel steps, must stay at least half the median of the segment's own (9 points over its
+      middle 80%); ends never move inward (segments shorter than 2 map pixels are left as they
+      are; a reach over 4 acts as 4). Needs the image, as ``edge_px``
     """
 
     align_px: float
@@ -60,6 +73,8 @@ class Refine(TypedDict, total=False):
     trim_min_line: float
     merge_px: float
     merge_weight: float
+    edge_px: float
+    edge_extend_px: float
 
 
 class DecodeOptions(TypedDict, total=False):
@@ -132,7 +147,7 @@ def _over(base: Mapping[str, Any], new: Mapping[str, Any]) -> Dict[str, Any]:
 
 
 def decode(root: np.ndarray, disp: np.ndarray, line: Optional[np.ndarray] = None, *, spec: Optional[str] = None,
-           **options: Unpack[DecodeOptions]) -> Tuple[np.ndarray, np.ndarray]:
+           image: Any = None, **options: Unpack[DecodeOptions]) -> Tuple[np.ndarray, np.ndarray]:
     """Decode one image's maps into ``(lines, scores)``: lines ``(N, 4)`` as ``x1, y1, x2, y2``,
     scores ``(N,)``, best first.
 
@@ -140,7 +155,9 @@ def decode(root: np.ndarray, disp: np.ndarray, line: Optional[np.ndarray] = None
     is ``(4, H, W)`` or ``(H, W, 4)`` (optionally with a batch axis of 1). Float32 arrays are read
     without a copy. ``spec`` picks the family defaults (``"tplsd"``, the default, or ``"mlsd"``);
     ``options`` (:class:`DecodeOptions`) override single settings. An unknown option, or a value of
-    the wrong type, raises ``InvalidValueError`` naming it.
+    the wrong type, raises ``InvalidValueError`` naming it. ``image``: the image the maps were
+    predicted from (a numpy array or PIL image, as :meth:`Detector.detect` takes), which
+    ``refine={"edge_px": D}`` and ``edge_extend_px`` need; ``scale`` maps the maps onto it.
 
     >>> import numpy as np, tplsd
     >>> root = np.zeros((8, 8), np.float32); root[4, 3] = 0.75
@@ -150,7 +167,11 @@ def decode(root: np.ndarray, disp: np.ndarray, line: Optional[np.ndarray] = None
     ([[2.0, 8.0, 10.0, 8.0]], [0.75])
     """
     line = None if line is None else _f32(line, "line")
-    return _core.decode(_f32(root, "root"), _f32(disp, "displacement"), line, spec, _options(options))
+    if image is not None:
+        from .detector import _as_array  # the one reader of image arrays
+
+        image = _as_array(image)
+    return _core.decode(_f32(root, "root"), _f32(disp, "displacement"), line, spec, _options(options), image)
 
 
 def peaks(root: np.ndarray, disp: np.ndarray, line: Optional[np.ndarray] = None, *, spec: Optional[str] = None,

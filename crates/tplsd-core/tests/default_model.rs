@@ -22,6 +22,7 @@ fn embedded_model_finds_the_example_scene_lines() {
     // The decoding chosen on the validation split (MODEL_CARD.md, "Decoding").
     let d = &det.spec().decode;
     assert_eq!((d.alpha, d.nms_kernel, d.refine.align_px), (0.0, 3, 1.5));
+    assert_eq!((d.refine.edge_px, d.refine.edge_extend_px), (0.4, 1.5));
 
     let examples = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../examples");
     let image = open_image(examples.join("room.png")).unwrap();
@@ -48,5 +49,5 @@ fn embedded_model_finds_the_example_scene_lines() {
     let sample = Sample { filename: "room.png", width: 480.0, height: 360.0, gt: &gt, pred: &pred, scores: &scores };
     let report = evaluate(&[sample], &EvalConfig::default()).unwrap();
     let sap10 = report.sap[&10].ap;
-    assert!(sap10 > 58.0, "sAP10 {sap10:.1} on the example scene (63.6 when the model was made)");
+    assert!(sap10 > 58.0, "sAP10 {sap10:.1} on the example scene (61.4 when the model was made)");
 }

@@ -6,7 +6,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyDict, PyDictMethods};
 use tplsd_core::{DecodeConfig, Maps};
 
-use crate::convert::{Lines, Points, maps, segments_to_numpy};
+use crate::convert::{Lines, Points, array_to_image, maps, segments_to_numpy};
 use crate::errors::{InvalidValueError, ShapeError, to_py};
 
 /// Decoder settings from a preset name and a dict of overrides. The dict is read by serde into
@@ -75,9 +75,10 @@ pub(crate) fn decode_config(
     Ok(c)
 }
 
-/// decode(root, disp, line=None, preset=None, options=None) -> (lines (N, 4), scores (N,))
+/// decode(root, disp, line=None, preset=None, options=None, image=None) -> (lines (N, 4), scores (N,));
+/// `image` an array as `Detector.detect_array` takes, for `refine.edge_px`.
 #[pyfunction]
-#[pyo3(signature = (root, disp, line=None, preset=None, options=None))]
+#[pyo3(signature = (root, disp, line=None, preset=None, options=None, image=None))]
 pub(crate) fn decode<'py>(
     py: Python<'py>,
     root: PyReadonlyArrayDyn<'py, f32>,
@@ -85,10 +86,15 @@ pub(crate) fn decode<'py>(
     line: Option<PyReadonlyArrayDyn<'py, f32>>,
     preset: Option<&str>,
     options: Option<&Bound<'py, PyDict>>,
+    image: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Lines<'py>> {
     let cfg = decode_config(DecodeConfig::tplsd(), preset, options)?;
     let (r, d, l) = (root.as_array(), disp.as_array(), line.as_ref().map(|l| l.as_array()));
-    let m = maps(&r, &d, l.as_ref())?;
+    let gray = image.map(|i| array_to_image(i).map(|img| tplsd_core::infer::gray(&img))).transpose()?;
+    let mut m = maps(&r, &d, l.as_ref())?;
+    if let Some(g) = &gray {
+        m = m.with_image(g.view()).map_err(to_py)?;
+    }
     let segs = py.detach(|| tplsd_core::decode(&m, &cfg)).map_err(to_py)?;
     Ok(segments_to_numpy(py, &segs))
 }

@@ -98,7 +98,7 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
     # segments along the line map's ridge and merges those lying along a better one
     "decode": {"threshold": 0.01, "alpha": 0.5, "nms_kernel": 5, "length_scale": 0.0, "dedupe": 0.0,
                "refine": {"align_px": 0.0, "snap_px": 0.0, "extend_min_line": 0.0, "trim_min_line": 0.0, "merge_px": 0.0,
-                          "merge_weight": 0.2}},
+                          "merge_weight": 0.2, "edge_px": 0.0, "edge_extend_px": 0.0}},
 }
 
 # [decode] settings of checkpoints written before the refinements were grouped: old name, new name
@@ -345,9 +345,11 @@ def validate(model, dataset, device, cfg, batch_size: int = 8, progress: bool = 
             o = model(batch["image"].to(device))
             maps = [o[n].float().cpu().numpy() for n in ("root", "disp", "line")]
             scale = size / maps[0].shape[-1]
-            # every [decode] setting is a decoder option of that name (the config accepts no others)
+            # every [decode] setting is a decoder option of that name (the config accepts no others),
+            # but refine.edge_px and edge_extend_px: they need the full-resolution image, which
+            # validation does not have (they move segments and never change a score)
             dec = decode_batch(maps[0][:, 0], maps[1], maps[2][:, 0], spec="tplsd", scale=scale,
-                               **cfg["decode"])
+                               **_without_edge(cfg["decode"]))
             preds, gts = [], []
             for (lines, scores), gt in zip(dec, batch["lines"]):
                 name = f"{k:06d}"
@@ -360,9 +362,18 @@ def validate(model, dataset, device, cfg, batch_size: int = 8, progress: bool = 
     return r if full else {key: r[key] for key in ("sAP5", "sAP10", "sAP15", "LAP", "FH", "APH")}
 
 
+def _without_edge(decode: Dict[str, Any]) -> Dict[str, Any]:
+    """``[decode]`` with ``refine.edge_px`` and ``refine.edge_extend_px`` off."""
+    refine = decode.get("refine")
+    return {**decode, "refine": {**refine, "edge_px": 0.0, "edge_extend_px": 0.0}} if isinstance(refine, dict) \
+        else decode
+
+
 def calibrate_threshold(model, cfg: Dict[str, Any], progress: bool = True) -> float:
     """The score threshold at the best F-score of the sAP10 curve on the config's validation set
-    (a decoding default for an exported model that does not look at any test data)."""
+    (a decoding default for an exported model that does not look at any test data), decoded with
+    the config's ``[decode]`` but ``refine.edge_px`` and ``edge_extend_px`` (validation has no
+    full-resolution image)."""
     if not cfg["data"]["val"]:
         raise ValueError("the checkpoint's config has no validation set (data.val) to calibrate on")
     ds = _dataset(cfg, "val", int(cfg["run"]["seed"]), model.cfg.stride, model.cfg.spec)

@@ -31,7 +31,8 @@ pub struct DecodeConfig {
     /// away from the midpoint repeat the segment. 0 disables it (TP-LSD, M-LSD).
     pub dedupe: f32,
     /// Refinements of each segment on the line map and merging, applied after the length filter
-    /// in a fixed order (align, snap, extend, trim; then `dedupe`; then merge); all off by default.
+    /// in a fixed order (align, snap, extend, trim; then `dedupe`; then merge; then, in image
+    /// pixels, edge and edge extend); all off by default.
     pub refine: Refine,
     /// Map-to-image scale `[sx, sy]`: image coordinate = map coordinate * scale. Deserialises
     /// from a pair or from one number for both axes.
@@ -46,8 +47,8 @@ pub struct DecodeConfig {
 
 /// The refinements, in the order they run. The names carry their units: `_px` are map pixels,
 /// `_min_line` are line-map values (probabilities, in [0, 1]), `merge_weight` is a weight in
-/// [0, 1]. `align_px`, `snap_px`, `extend_min_line` and `trim_min_line` need a line map. TP-LSD
-/// and M-LSD use none of them ([`Refine::OFF`]).
+/// [0, 1]. `align_px`, `snap_px`, `extend_min_line` and `trim_min_line` need a line map,
+/// `edge_px` and `edge_extend_px` the image. TP-LSD and M-LSD use none of them ([`Refine::OFF`]).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Refine {
@@ -88,6 +89,29 @@ pub struct Refine {
     /// read as probabilities, clamped to [0, 1]); a segment nothing merges into keeps its score.
     /// In [0, 1]; 0 merges without changing scores.
     pub merge_weight: f32,
+    /// When positive, turn and move each segment (after all the above, in image pixels) onto the
+    /// image's own edge, at most this many map pixels either side of it (along its normal, at the
+    /// map-to-image scale): the full-resolution image sees an edge more finely than the maps do,
+    /// which matters most for the angle of a short segment. At 9 points over the segment's middle
+    /// 80%, the gray image's profile across it is smoothed (a Gaussian of 1 image pixel) and
+    /// differentiated, and the edge is its highest derivative of the segment's own polarity (the
+    /// sign of the derivatives summed over the segment), to a sub-sample peak; a straight line is
+    /// fitted through those points (weighted by the squared derivative), and the segment is put
+    /// on it with its length unchanged. A segment shorter than 2 map pixels, one where fewer than
+    /// 3 points find an edge inside the reach, and one the fit would turn by more than 15 degrees
+    /// are left as they are. A reach over [`EDGE_MAX_PX`](super::EDGE_MAX_PX) (4) acts as 4.
+    /// Needs the image ([`Maps::with_image`](super::Maps::with_image); `Detector` passes it).
+    /// 0 disables it.
+    pub edge_px: f32,
+    /// When positive, then grow each end straight on, at most this many map pixels (along the
+    /// segment, at the map-to-image scale), while the image's edge continues: the derivative
+    /// across the segment (a derivative of Gaussian of 1 image pixel, of the segment's own
+    /// polarity) is followed from this far inside each end outward in steps of half an image
+    /// pixel, and the end goes where it first falls under half the median of the segment's own
+    /// (at 9 points over its middle 80%). An end never moves inward, nor when the edge is already
+    /// weaker than that at the innermost point. Segments shorter than 2 map pixels are left as
+    /// they are; a reach over 4 acts as 4. Needs the image, as `edge_px`. 0 disables it.
+    pub edge_extend_px: f32,
 }
 
 impl Refine {
@@ -99,6 +123,8 @@ impl Refine {
         trim_min_line: 0.0,
         merge_px: 0.0,
         merge_weight: 0.2,
+        edge_px: 0.0,
+        edge_extend_px: 0.0,
     };
 }
 
@@ -165,6 +191,13 @@ impl DecodeConfig {
         .find(|&(_, v)| v > 0.0)
     }
 
+    /// The first setting that is on and needs the image (`refine.edge_px`,
+    /// `refine.edge_extend_px`), with its value.
+    pub fn needs_image(&self) -> Option<(&'static str, f32)> {
+        let r = &self.refine;
+        [("refine.edge_px", r.edge_px), ("refine.edge_extend_px", r.edge_extend_px)].into_iter().find(|&(_, v)| v > 0.0)
+    }
+
     /// Checks every field's range.
     pub fn validate(&self) -> Result<()> {
         if self.nms_kernel == 0 || self.nms_kernel.is_multiple_of(2) {
@@ -190,6 +223,8 @@ impl DecodeConfig {
         non_negative("refine.extend_min_line", r.extend_min_line)?;
         non_negative("refine.trim_min_line", r.trim_min_line)?;
         non_negative("refine.merge_px", r.merge_px)?;
+        non_negative("refine.edge_px", r.edge_px)?;
+        non_negative("refine.edge_extend_px", r.edge_extend_px)?;
         if !(0.0..=1.0).contains(&r.merge_weight) {
             return Err(Error::InvalidValue(format!("refine.merge_weight must be in [0, 1], got {}", r.merge_weight)));
         }
@@ -243,6 +278,11 @@ mod tests {
                 "refine.merge_px",
                 DecodeConfig { refine: Refine { merge_px: f32::NEG_INFINITY, ..Refine::OFF }, ..base.clone() },
             ),
+            ("refine.edge_px", DecodeConfig { refine: Refine { edge_px: -0.5, ..Refine::OFF }, ..base.clone() }),
+            (
+                "refine.edge_extend_px",
+                DecodeConfig { refine: Refine { edge_extend_px: f32::NAN, ..Refine::OFF }, ..base.clone() },
+            ),
             (
                 "refine.merge_weight",
                 DecodeConfig { refine: Refine { merge_weight: 1.5, ..Refine::OFF }, ..base.clone() },
@@ -287,7 +327,7 @@ mod tests {
         let json = serde_json::to_string(&Refine::OFF).unwrap();
         assert_eq!(
             json,
-            r#"{"align_px":0.0,"snap_px":0.0,"extend_min_line":0.0,"trim_min_line":0.0,"merge_px":0.0,"merge_weight":0.2}"#
+            r#"{"align_px":0.0,"snap_px":0.0,"extend_min_line":0.0,"trim_min_line":0.0,"merge_px":0.0,"merge_weight":0.2,"edge_px":0.0,"edge_extend_px":0.0}"#
         );
         // the names before the group are not read as it
         let e = serde_json::from_str::<DecodeConfig>(r#"{"snap": 1.0}"#).unwrap_err().to_string();

@@ -16,6 +16,9 @@ pub struct Maps<'a> {
     pub disp: ArrayView3<'a, f32>,
     /// Optional line segmentation map, for PFM.
     pub line: Option<ArrayView2<'a, f32>>,
+    /// Optional gray image `(H, W)` the maps were predicted from, at its own resolution, for
+    /// [`Refine::edge_px`](super::Refine::edge_px); see [`Maps::with_image`].
+    pub image: Option<ArrayView2<'a, f32>>,
 }
 
 impl<'a> Maps<'a> {
@@ -40,7 +43,7 @@ impl<'a> Maps<'a> {
                 l.shape()
             )));
         }
-        Ok(Maps { root, disp, line })
+        Ok(Maps { root, disp, line, image: None })
     }
 
     /// Accepts the layouts models produce: root and line as `(H, W)`, `(1, H, W)`, `(1, 1, H, W)`,
@@ -71,6 +74,19 @@ impl<'a> Maps<'a> {
             }
         };
         Maps::new(root, disp, line)
+    }
+
+    /// These maps with the gray image they were predicted from (any intensity scale: the edge
+    /// refinement uses only where its derivative peaks), in image pixels: the decoder's `scale`
+    /// maps map points onto it. Pixel `(c, r)` is the value at the point `(c + 0.5, r + 0.5)`.
+    /// An image with no pixels is an error. See [`crate::infer::gray`] for one from an
+    /// `image::DynamicImage`.
+    pub fn with_image(mut self, image: ArrayView2<'a, f32>) -> Result<Self> {
+        if image.is_empty() {
+            return Err(Error::Shape(format!("image has shape {:?}; it needs at least one pixel", image.shape())));
+        }
+        self.image = Some(image);
+        Ok(self)
     }
 
     /// Map height and width.

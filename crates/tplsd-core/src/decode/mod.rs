@@ -22,8 +22,11 @@
 //!    angle under 3 degrees with their extents overlapping) is joined to it, which grows to cover
 //!    both and gains confidence: its score becomes `1 - (1 - s) * prod(1 - merge_weight * s_i)`
 //!    over the segments joined to it; the segments are then re-ranked by these scores;
-//! 8. coordinates are scaled to the image, clipped to it (a segment with no part in it is dropped)
-//!    and put in canonical endpoint order.
+//! 8. coordinates are scaled to the image; with the image ([`Maps::with_image`]; not in the
+//!    paper), `refine.edge_px > 0` turns and moves each segment onto the image's own edge at full
+//!    resolution and `refine.edge_extend_px > 0` then grows its ends along that edge; segments
+//!    are clipped to the image (one with no part in it is dropped) and put in canonical endpoint
+//!    order.
 //!
 
 mod config;
@@ -42,7 +45,11 @@ pub use peaks::{Peak, peaks};
 use crate::{Error, Result, Segment};
 use merge::merge;
 use peaks::{key_index, key_score, select, sort_keys};
-use refine::{align, extend, snap, trim};
+use refine::{Gray, align, edge, edge_extend, extend, snap, trim};
+
+/// The largest reach of [`Refine::edge_px`] and [`Refine::edge_extend_px`], in map pixels: a
+/// larger one acts as this.
+pub const EDGE_MAX_PX: f32 = 4.0;
 
 /// Decodes one image's maps into segments sorted by descending score.
 ///
@@ -66,6 +73,11 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
     sort_keys(&mut keys, row_major);
     if let (None, Some((name, v))) = (&maps.line, cfg.needs_line_map()) {
         return Err(Error::InvalidValue(format!("{name} = {v} needs a line map; these maps have none")));
+    }
+    if let (None, Some((name, v))) = (&maps.image, cfg.needs_image()) {
+        return Err(Error::InvalidValue(format!(
+            "{name} = {v} needs the image (Maps::with_image; tplsd.decode(..., image=...)); these maps have none"
+        )));
     }
     let channels = [0, 1, 2, 3].map(|c| maps.disp.index_axis(Axis(0), c));
     let reach_limit = 2.0 * ((w * w + h * h) as f32).sqrt();
@@ -131,10 +143,17 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
         kept = merge(&kept, cfg.refine.merge_px, cfg.refine.merge_weight);
     }
     let [sx, sy] = cfg.scale;
+    // The image in row-major order, when a refinement samples it.
+    let standard = maps.image.as_ref().filter(|_| cfg.needs_image().is_some()).map(|v| v.as_standard_layout());
+    let gray = standard.as_ref().map(|g| Gray {
+        data: g.as_slice().expect("a standard layout array is one slice"),
+        width: g.ncols(),
+        height: g.nrows(),
+    });
     let inside = |v: glam::Vec2| v.x >= 0.0 && v.y >= 0.0 && v.x <= bw && v.y <= bh;
-    let mut out = Vec::with_capacity(kept.len());
-    for m in kept {
-        let mut s = Segment::new(m.start.x * sx, m.start.y * sy, m.end.x * sx, m.end.y * sy, m.score);
+    let mut scaled = Vec::with_capacity(kept.len());
+    for m in &kept {
+        let s = Segment::new(m.start.x * sx, m.start.y * sy, m.end.x * sx, m.end.y * sy, m.score);
         // Finite displacements can still overflow f32 once added and scaled (found by fuzzing).
         if !(s.start.is_finite() && s.end.is_finite()) {
             return Err(Error::NonFinite(format!(
@@ -142,6 +161,33 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
                 m.start, m.end, cfg.scale
             )));
         }
+        scaled.push(s);
+    }
+    if let Some(image) = gray {
+        // One after another: in parallel (rayon), Detector's decoding ran slower beside ONNX
+        // Runtime's threads, which spin for a while after each run.
+        let on_image = |(m, s): (&Segment, Segment)| -> Segment {
+            let len = m.length();
+            if !(2.0..=reach_limit).contains(&len) {
+                return s;
+            }
+            // The reaches, map pixels across and along the segment, in image pixels; their time
+            // grows with them, and beyond a few map pixels the edge is another line's.
+            let u = glam::DVec2::new((m.end.x - m.start.x) as f64, (m.end.y - m.start.y) as f64) / len as f64;
+            let to_image = |v: glam::DVec2| glam::DVec2::new(v.x * sx as f64, v.y * sy as f64).length();
+            let (r, mut s) = (&cfg.refine, s);
+            if r.edge_px > 0.0 {
+                s = edge(s, image, r.edge_px.min(EDGE_MAX_PX) as f64 * to_image(glam::DVec2::new(-u.y, u.x)));
+            }
+            if r.edge_extend_px > 0.0 {
+                s = edge_extend(s, image, r.edge_extend_px.min(EDGE_MAX_PX) as f64 * to_image(u));
+            }
+            s
+        };
+        scaled = kept.iter().zip(scaled).map(on_image).collect();
+    }
+    let mut out = Vec::with_capacity(scaled.len());
+    for mut s in scaled {
         if cfg.clip && !(inside(s.start) && inside(s.end)) {
             // The root point lies inside the image, but both displacements can point out of it.
             match s.clipped(bw, bh) {

@@ -1,6 +1,7 @@
 //! Step 5: turning and moving segments onto the line map's principal axis around them (`align`),
 //! moving them sideways onto its ridge (`snap`), growing their ends along it (`extend`) and
-//! pulling back ends past it (`trim`).
+//! pulling back ends past it (`trim`); and step 8's turning and moving of segments onto the
+//! image's own edge, at its full resolution (`edge`).
 
 use ndarray::ArrayView2;
 
@@ -164,6 +165,232 @@ pub(super) fn snap(seg: Segment, line: &ArrayView2<f32>, logits: bool, reach: f3
     Segment::new(p.x, p.y, q.x, q.y, seg.score)
 }
 
+/// The share of a segment's length either side of its midpoint that [`edge`] samples, and at how
+/// many points (as [`align`]).
+const EDGE_SPAN: f64 = 0.4;
+const EDGE_ALONG: usize = 9;
+/// Spacing of the intensity profile [`edge`] samples across a segment, in image pixels.
+const EDGE_STEP: f64 = 0.25;
+/// The standard deviation of the Gaussian [`edge`] smooths each profile with, in image pixels:
+/// without it, noise and the blocks of an upscaled image move the peaks.
+const EDGE_SIGMA: f64 = 1.0;
+/// The largest turn [`edge`] makes, in degrees.
+const EDGE_MAX_TURN_DEG: f64 = 15.0;
+
+/// A gray image in row-major order, for [`edge`] and [`edge_extend`]'s many bilinear samples.
+#[derive(Clone, Copy)]
+pub(super) struct Gray<'a> {
+    pub data: &'a [f32],
+    pub width: usize,
+    pub height: usize,
+}
+
+impl Gray<'_> {
+    /// The image at `p` (image pixels; pixel `(c, r)` is the value at its centre
+    /// `(c + 0.5, r + 0.5)`), bilinear, with points outside the pixel centres' span taking the
+    /// nearest border value.
+    fn at(&self, p: glam::DVec2) -> f64 {
+        let (w, h) = (self.width, self.height);
+        let x = (p.x - 0.5).clamp(0.0, (w - 1) as f64);
+        let y = (p.y - 0.5).clamp(0.0, (h - 1) as f64);
+        let (x0, y0) = (x as usize, y as usize); // non-negative: truncation is floor
+        let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+        let (fx, fy) = (x - x0 as f64, y - y0 as f64);
+        let v = |r: usize, c: usize| self.data[r * w + c] as f64;
+        (1.0 - fy) * ((1.0 - fx) * v(y0, x0) + fx * v(y0, x1)) + fy * ((1.0 - fx) * v(y1, x0) + fx * v(y1, x1))
+    }
+}
+
+/// `seg` (image pixels) turned and moved onto the edge of `image` (gray, image pixels) within
+/// `reach` image pixels across it (rounded to [`EDGE_STEP`]; under half a step does nothing);
+/// see [`Refine::edge_px`](super::Refine::edge_px). At each of [`EDGE_ALONG`] points over the
+/// segment's middle 80%, the intensity profile across it is smoothed with a Gaussian of
+/// [`EDGE_SIGMA`] and differentiated; the edge is the highest derivative of the segment's own
+/// polarity (the sign of the derivatives' sum over all points: a dark-to-light edge stays one),
+/// to a sub-sample peak. A straight line is fitted through the edge points (weighted by the
+/// squared derivative there), and the segment is put on it with its length unchanged.
+/// Unchanged when fewer than 3 points find a peak inside the reach (not at its ends), when there
+/// is no polarity (a flat image), and when the fit would turn it by more than 15 degrees.
+pub(super) fn edge(seg: Segment, image: Gray, reach: f64) -> Segment {
+    let (a, b) = (seg.start.as_dvec2(), seg.end.as_dvec2());
+    let len = a.distance(b);
+    let (h, w) = (image.height, image.width);
+    // Edge offsets (j - half) * step, j in 0..=last: the reach rounded to the step, so that a
+    // reach a rounding below a whole number of steps samples the same offsets as that number.
+    let half = (reach / EDGE_STEP).round();
+    if h == 0 || w == 0 || len.is_nan() || len <= 0.0 || half.is_nan() || half < 1.0 {
+        return seg;
+    }
+    let (half, last) = (half as usize, 2 * half as usize);
+    let u = (b - a) / len;
+    let n = glam::DVec2::new(-u.y, u.x);
+    let m = (a + b) / 2.0;
+    // The profile reaches `ext` steps further either side, so that the smoothing and the
+    // derivative at the reach's ends see only sampled values.
+    let ext = (3.0 * EDGE_SIGMA / EDGE_STEP).ceil() as usize + 1;
+    let kernel: Vec<f64> = {
+        let k: Vec<f64> = (0..2 * ext - 1)
+            .map(|i| (-0.5 * ((i as f64 - (ext - 1) as f64) * EDGE_STEP / EDGE_SIGMA).powi(2)).exp())
+            .collect();
+        let sum: f64 = k.iter().sum();
+        k.into_iter().map(|v| v / sum).collect()
+    };
+    let count = last + 1 + 2 * ext; // profile offsets (k - half - ext) * step
+    let mut profile = vec![0.0; count];
+    let mut smooth = vec![0.0; count - 2 * (ext - 1)]; // smooth[i] is at profile index i + ext - 1
+    let mut grads = Vec::with_capacity(EDGE_ALONG * (last + 1)); // derivatives, point by point
+    let mut ts = [0.0; EDGE_ALONG];
+    for (i, t) in ts.iter_mut().enumerate() {
+        *t = (2.0 * i as f64 / (EDGE_ALONG - 1) as f64 - 1.0) * EDGE_SPAN * len;
+        for (k, v) in profile.iter_mut().enumerate() {
+            let o = (k as f64 - (half + ext) as f64) * EDGE_STEP;
+            let p = m + n * o + u * *t;
+            *v = image.at(p);
+        }
+        for (s, out) in smooth.iter_mut().enumerate() {
+            *out = kernel.iter().zip(&profile[s..s + kernel.len()]).map(|(k, v)| k * v).sum();
+        }
+        // The derivative at edge offset j (profile index ext + j) from the smoothed values either side.
+        for j in 0..=last {
+            grads.push((smooth[j + 2] - smooth[j]) / (2.0 * EDGE_STEP));
+        }
+    }
+    let total: f64 = grads.iter().sum();
+    if total.is_nan() || total == 0.0 {
+        return seg; // flat, or NaN in the image
+    }
+    let sign = total.signum();
+    let (mut sw, mut st, mut stt, mut so, mut sto, mut found) = (0.0, 0.0, 0.0, 0.0, 0.0, 0);
+    for (i, &t) in ts.iter().enumerate() {
+        let g = |j: usize| (grads[i * (last + 1) + j] * sign).max(0.0);
+        let mut jm = 0;
+        for j in 1..=last {
+            if g(j) > g(jm) {
+                jm = j;
+            }
+        }
+        if jm == 0 || jm == last {
+            continue; // the edge lies beyond the reach, or there is none
+        }
+        let (y0, y1, y2) = (g(jm - 1), g(jm), g(jm + 1));
+        let den = y0 - 2.0 * y1 + y2;
+        if den.is_nan() || den >= 0.0 {
+            continue; // no peak (a plateau)
+        }
+        let o = (jm as f64 - half as f64) * EDGE_STEP + 0.5 * (y0 - y2) / den * EDGE_STEP;
+        let wt = y1 * y1;
+        sw += wt;
+        st += wt * t;
+        stt += wt * t * t;
+        so += wt * o;
+        sto += wt * t * o;
+        found += 1;
+    }
+    let det = sw * stt - st * st;
+    if found < 3 || sw.is_nan() || sw <= 0.0 || det.is_nan() || det <= 1e-9 {
+        return seg;
+    }
+    let slope = (sw * sto - st * so) / det;
+    let offset = (so - slope * st) / sw;
+    let turn = slope.atan();
+    if !turn.is_finite() || !offset.is_finite() || turn.abs() > EDGE_MAX_TURN_DEG.to_radians() {
+        return seg;
+    }
+    let d = u * turn.cos() + n * turn.sin();
+    let c = m + n * offset;
+    let (p, q) = ((c - d * (len / 2.0)).as_vec2(), (c + d * (len / 2.0)).as_vec2());
+    Segment::new(p.x, p.y, q.x, q.y, seg.score)
+}
+
+/// Spacing of the points [`edge_extend`] tests beyond each end of a segment, in image pixels.
+const EDGE_EXTEND_STEP: f64 = 0.5;
+/// The share of a segment's own edge strength that the image's edge must keep for
+/// [`edge_extend`] to grow an end over it.
+const EDGE_EXTEND_SHARE: f64 = 0.5;
+/// Spacing of the samples across a segment that [`derivative_weights`] weighs, in image pixels.
+const DERIVATIVE_STEP: f64 = 0.5;
+
+/// Derivative-of-Gaussian weights (standard deviation [`EDGE_SIGMA`]) at offsets `(k - e) *`
+/// [`DERIVATIVE_STEP`] for `k` in `0..=2e`, `e = 3 sigma / step`, scaled so that a ramp of slope 1
+/// gives 1.
+fn derivative_weights() -> Vec<f64> {
+    let e = (3.0 * EDGE_SIGMA / DERIVATIVE_STEP).round() as i64;
+    let w: Vec<f64> = (-e..=e)
+        .map(|k| {
+            let o = k as f64 * DERIVATIVE_STEP;
+            o * (-0.5 * (o / EDGE_SIGMA).powi(2)).exp()
+        })
+        .collect();
+    let norm: f64 = (-e..=e).zip(&w).map(|(k, v)| v * k as f64 * DERIVATIVE_STEP).sum();
+    w.into_iter().map(|v| v / norm).collect()
+}
+
+/// The image's derivative across a segment (unit normal `n`) at `p`, from `weights`
+/// ([`derivative_weights`]).
+fn derivative_across(image: Gray, p: glam::DVec2, n: glam::DVec2, weights: &[f64]) -> f64 {
+    let e = (weights.len() / 2) as f64;
+    weights.iter().enumerate().map(|(k, w)| w * image.at(p + n * ((k as f64 - e) * DERIVATIVE_STEP))).sum()
+}
+
+/// `seg` (image pixels) with each end grown straight on while the edge of `image` continues, at
+/// most `reach` image pixels (rounded to [`EDGE_EXTEND_STEP`]); see
+/// [`Refine::edge_extend_px`](super::Refine::edge_extend_px). The edge's strength is the
+/// derivative across the segment ([`derivative_weights`]) of the segment's own polarity (the sign
+/// of its sum over [`EDGE_ALONG`] points of the middle 80%), clipped at 0. From `reach` inside
+/// each end outward, in steps of [`EDGE_EXTEND_STEP`], the end goes to the first point where the
+/// strength falls under [`EDGE_EXTEND_SHARE`] of the median over those points (to the crossing,
+/// linearly), or to `reach` beyond it when it never does. An end never moves inward, nor when the
+/// strength is already under the share at the innermost point; a segment without polarity or
+/// strength is unchanged.
+pub(super) fn edge_extend(seg: Segment, image: Gray, reach: f64) -> Segment {
+    let (a, b) = (seg.start.as_dvec2(), seg.end.as_dvec2());
+    let len = a.distance(b);
+    let half = (reach / EDGE_EXTEND_STEP).round();
+    if image.width == 0 || image.height == 0 || len.is_nan() || len <= 0.0 || half.is_nan() || half < 1.0 {
+        return seg;
+    }
+    let half = half as usize;
+    let u = (b - a) / len;
+    let n = glam::DVec2::new(-u.y, u.x);
+    let m = (a + b) / 2.0;
+    let weights = derivative_weights();
+    let mut inside = [0.0; EDGE_ALONG];
+    for (i, d) in inside.iter_mut().enumerate() {
+        let t = (2.0 * i as f64 / (EDGE_ALONG - 1) as f64 - 1.0) * EDGE_SPAN * len;
+        *d = derivative_across(image, m + u * t, n, &weights);
+    }
+    let total: f64 = inside.iter().sum();
+    if total.is_nan() || total == 0.0 {
+        return seg;
+    }
+    let sign = total.signum();
+    let mut strengths = inside.map(|d| (d * sign).max(0.0));
+    strengths.sort_by(f64::total_cmp);
+    let level = EDGE_EXTEND_SHARE * strengths[EDGE_ALONG / 2];
+    if level.is_nan() || level <= 0.0 {
+        return seg;
+    }
+    let grown = |end: glam::DVec2, out: glam::DVec2| -> glam::DVec2 {
+        let at = |k: usize| (k as f64 - half as f64) * EDGE_EXTEND_STEP;
+        let strength = |k: usize| (derivative_across(image, end + out * at(k), n, &weights) * sign).max(0.0);
+        let mut before = strength(0);
+        if before < level {
+            return end;
+        }
+        for k in 1..=2 * half {
+            let now = strength(k);
+            if now < level {
+                let s = at(k - 1) + EDGE_EXTEND_STEP * (before - level) / (before - now);
+                return end + out * s.max(0.0);
+            }
+            before = now;
+        }
+        end + out * at(2 * half)
+    };
+    let (p, q) = (grown(a, -u).as_vec2(), grown(b, u).as_vec2());
+    Segment::new(p.x, p.y, q.x, q.y, seg.score)
+}
+
 /// How far across a segment [`extend`] looks for the ridge, and in what steps (map pixels).
 const EXTEND_REACH: f64 = 1.5;
 const EXTEND_STEP: f64 = 0.5;
@@ -289,6 +516,43 @@ mod tests {
         let across = Array2::from_shape_fn((h, w), |(_, x)| (-0.5 * ((x as f32 - 48.0) / 0.8).powi(2)).exp());
         let maps = Maps::new(root.view(), disp.view(), Some(across.view())).unwrap();
         assert_eq!(decode(&maps, &cfg(2.0)).unwrap()[0].to_array(), at(0.0));
+    }
+
+    #[test]
+    fn edge_turns_and_moves_a_segment_onto_the_images_edge_at_full_resolution() {
+        // A dark-to-light step along y = 61.3 + 0.04 (x - 96) in a 192 x 128 image; maps at a quarter of it.
+        let image = Array2::from_shape_fn((128, 192), |(r, c)| {
+            let (x, y) = (c as f32 + 0.5, r as f32 + 0.5);
+            (40.0 + 160.0 / (1.0 + (-(y - (61.3 + 0.04 * (x - 96.0))) / 0.8).exp())).round()
+        });
+        let (root, disp) = one_segment(32, 48, (15, 24), [-8.0, 0.3, 8.0, 0.3]); // (64, 61.2) - (128, 61.2)
+        let cfg = |edge_px| DecodeConfig {
+            alpha: 0.0,
+            scale: [4.0, 4.0],
+            refine: Refine { edge_px, ..Refine::OFF },
+            ..DecodeConfig::tplsd()
+        };
+        let plain = Maps::new(root.view(), disp.view(), None).unwrap();
+        let with_image = plain.clone().with_image(image.view()).unwrap();
+        let before = decode(&plain, &cfg(0.0)).unwrap()[0].to_array();
+        let [x1, y1, x2, y2] = decode(&with_image, &cfg(0.4)).unwrap()[0].to_array();
+        let slope = (y2 - y1) / (x2 - x1);
+        assert!((slope - 0.04).abs() < 0.004, "slope {slope}");
+        assert!(((y1 + y2) / 2.0 - 61.3).abs() < 0.05, "{y1} {y2}");
+        assert!((((x2 - x1).powi(2) + (y2 - y1).powi(2)).sqrt() - 64.0).abs() < 1e-3);
+        // light-to-dark, the same edge is found
+        let inverted = image.mapv(|v| 255.0 - v);
+        let maps = plain.clone().with_image(inverted.view()).unwrap();
+        let [a1, b1, a2, b2] = decode(&maps, &cfg(0.4)).unwrap()[0].to_array();
+        assert!((a1 - x1).abs() < 1e-3 && (b1 - y1).abs() < 1e-3 && (a2 - x2).abs() < 1e-3 && (b2 - y2).abs() < 1e-3);
+        // a flat image has no edge: the segment stays
+        let flat = Array2::<f32>::from_elem((128, 192), 90.0);
+        assert_eq!(decode(&plain.clone().with_image(flat.view()).unwrap(), &cfg(0.4)).unwrap()[0].to_array(), before);
+        // without the image it is an error naming the setting, not a silent skip
+        let e = decode(&plain, &cfg(0.4)).unwrap_err().to_string();
+        assert!(e.contains("refine.edge_px = 0.4 needs the image"), "{e}");
+        let empty = Array2::<f32>::zeros((0, 5));
+        assert!(plain.with_image(empty.view()).unwrap_err().to_string().contains("at least one pixel"));
     }
 
     #[test]

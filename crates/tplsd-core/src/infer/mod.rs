@@ -19,6 +19,7 @@ use ort::session::Session;
 use ort::session::builder::GraphOptimizationLevel;
 use ort::value::Tensor;
 
+pub use preprocess::gray;
 pub use spec::{Color, Layout, ModelSpec, Normalize, Resize};
 
 use crate::decode::{self, DecodeConfig, Maps};
@@ -349,26 +350,28 @@ impl Detector {
         Ok(out)
     }
 
-    /// Decodes this model's outputs for an image of `width x height` with `cfg`
-    /// (its `scale` is replaced by image size / map size).
-    pub fn decode_outputs(
-        &self,
-        outputs: &Outputs,
-        width: u32,
-        height: u32,
-        cfg: &DecodeConfig,
-    ) -> Result<Vec<Segment>> {
+    /// Decodes this model's outputs for `image` with `cfg` (its `scale` is replaced by image size /
+    /// map size; with `refine.edge_px` or `refine.edge_extend_px` on, the image's [`gray`] is made
+    /// for them).
+    pub fn decode_outputs(&self, outputs: &Outputs, image: &DynamicImage, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
         let get =
             |name: &str| outputs.get(name).ok_or_else(|| Error::Model(format!("output {name:?} missing from the run")));
         let line = self.spec.line_output.as_deref().map(get).transpose()?;
-        let maps = Maps::from_dyn(
+        let mut maps = Maps::from_dyn(
             get(&self.spec.root_output)?.view(),
             get(&self.spec.disp_output)?.view(),
             line.map(|l| l.view()),
         )
         .map_err(|e| Error::Model(e.to_string()))?;
         let (mh, mw) = maps.dim();
-        let cfg = DecodeConfig { scale: [width as f32 / mw as f32, height as f32 / mh as f32], ..cfg.clone() };
+        let cfg = DecodeConfig {
+            scale: [image.width() as f32 / mw as f32, image.height() as f32 / mh as f32],
+            ..cfg.clone()
+        };
+        let gray = cfg.needs_image().is_some().then(|| gray(image));
+        if let Some(g) = &gray {
+            maps = maps.with_image(g.view())?;
+        }
         decode::decode(&maps, &cfg)
     }
 
@@ -380,7 +383,7 @@ impl Detector {
     /// Detects with other decoder settings.
     pub fn detect_with(&self, image: &DynamicImage, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
         let outputs = self.run(image)?;
-        self.decode_outputs(&outputs, image.width(), image.height(), cfg)
+        self.decode_outputs(&outputs, image, cfg)
     }
 }
 

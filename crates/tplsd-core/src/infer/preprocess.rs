@@ -1,7 +1,7 @@
 //! Image to input tensor: resampling, colour order and normalisation, all in Rust.
 
 use image::DynamicImage;
-use ndarray::Array4;
+use ndarray::{Array2, Array4};
 
 use super::spec::{Color, Layout, ModelSpec, Normalize, Resize};
 
@@ -356,6 +356,29 @@ pub fn tplsd_lighting(rgb: &mut [f32], w: usize, h: usize) {
             p.iter_mut().for_each(|c| *c *= k);
         } else {
             p.fill(nv);
+        }
+    }
+}
+
+/// The gray image `(H, W)` of `image`: the mean of its red, green and blue values, 0 to 255
+/// (alpha ignored), what [`Refine::edge_px`](crate::Refine::edge_px) looks for edges in.
+pub fn gray(image: &DynamicImage) -> Array2<f32> {
+    let (w, h) = (image.width() as usize, image.height() as usize);
+    let mean_of = |raw: &[u8], c: usize| -> Array2<f32> {
+        let px = raw
+            .chunks_exact(c)
+            .map(|p| if c >= 3 { (p[0] as f32 + p[1] as f32 + p[2] as f32) / 3.0 } else { p[0] as f32 });
+        Array2::from_shape_vec((h, w), px.collect()).expect("w * h pixels")
+    };
+    match image {
+        DynamicImage::ImageRgb8(b) => mean_of(b.as_raw(), 3),
+        DynamicImage::ImageRgba8(b) => mean_of(b.as_raw(), 4),
+        DynamicImage::ImageLuma8(b) => mean_of(b.as_raw(), 1),
+        DynamicImage::ImageLumaA8(b) => mean_of(b.as_raw(), 2),
+        other => {
+            let b = other.to_rgb32f();
+            let px = b.as_raw().chunks_exact(3).map(|p| (p[0] + p[1] + p[2]) * (255.0 / 3.0));
+            Array2::from_shape_vec((h, w), px.collect()).expect("w * h pixels")
         }
     }
 }

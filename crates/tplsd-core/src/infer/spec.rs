@@ -341,6 +341,8 @@ mod tests {
             trim_min_line: 0.25,
             merge_px: 1.5,
             merge_weight: 0.3,
+            edge_px: 0.0,
+            edge_extend_px: 0.0,
         };
         assert_eq!(spec.decode, DecodeConfig { threshold: 0.773_882_03, refine, ..DecodeConfig::tplsd() });
         // written back in the new layout, and read again
