@@ -14,7 +14,7 @@
 //!
 //! Endpoints are put in the canonical order first (start = left-most; vertical: the upper one).
 //! Coordinates follow [`crate::segment`]: a map pixel `(c, r)` sits at map coordinate `(c, r)`, so
-//! [`crate::decode`] with `scale = image size / map size` inverts this encoding.
+//! [`crate::decode()`] with `scale = image size / map size` inverts this encoding.
 
 use ndarray::{Array2, Array3};
 use serde::{Deserialize, Serialize};

@@ -17,7 +17,8 @@ pub struct Maps<'a> {
     /// Optional line segmentation map, for PFM.
     pub line: Option<ArrayView2<'a, f32>>,
     /// Optional gray image `(H, W)` the maps were predicted from, at its own resolution, for
-    /// [`Refine::edge_px`](super::Refine::edge_px); see [`Maps::with_image`].
+    /// [`Refine::edge_px`](super::Refine::edge_px) and
+    /// [`Refine::edge_extend_px`](super::Refine::edge_extend_px); see [`Maps::with_image`].
     pub image: Option<ArrayView2<'a, f32>>,
 }
 
@@ -76,8 +77,8 @@ impl<'a> Maps<'a> {
         Maps::new(root, disp, line)
     }
 
-    /// These maps with the gray image they were predicted from (any intensity scale: the edge
-    /// refinement uses only where its derivative peaks), in image pixels: the decoder's `scale`
+    /// These maps with the gray image they were predicted from (any intensity scale: the image
+    /// refinements compare its derivatives with each other), in image pixels: the decoder's `scale`
     /// maps map points onto it. Pixel `(c, r)` is the value at the point `(c + 0.5, r + 0.5)`.
     /// An image with no pixels is an error. See [`crate::infer::gray`] for one from an
     /// `image::DynamicImage`.

@@ -151,9 +151,29 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
         height: g.nrows(),
     });
     let inside = |v: glam::Vec2| v.x >= 0.0 && v.y >= 0.0 && v.x <= bw && v.y <= bh;
-    let mut scaled = Vec::with_capacity(kept.len());
-    for m in &kept {
-        let s = Segment::new(m.start.x * sx, m.start.y * sy, m.end.x * sx, m.end.y * sy, m.score);
+    // On the image: the reaches, map pixels across and along the segment, in image pixels (their
+    // time grows with them, and beyond a few map pixels the edge is another line's).
+    let on_image = |image: Gray, m: &Segment, mut s: Segment| -> Segment {
+        let len = m.length();
+        if !(2.0..=reach_limit).contains(&len) {
+            return s;
+        }
+        let u = glam::DVec2::new((m.end.x - m.start.x) as f64, (m.end.y - m.start.y) as f64) / len as f64;
+        let to_image = |v: glam::DVec2| glam::DVec2::new(v.x * sx as f64, v.y * sy as f64).length();
+        let r = &cfg.refine;
+        if r.edge_px > 0.0 {
+            s = edge(s, image, r.edge_px.min(EDGE_MAX_PX) as f64 * to_image(glam::DVec2::new(-u.y, u.x)));
+        }
+        if r.edge_extend_px > 0.0 {
+            s = edge_extend(s, image, r.edge_extend_px.min(EDGE_MAX_PX) as f64 * to_image(u));
+        }
+        s
+    };
+    let mut out = Vec::with_capacity(kept.len());
+    // One after another: in parallel (rayon), the image refinements made Detector slower beside
+    // ONNX Runtime's threads, which spin for a while after each run.
+    for m in kept {
+        let mut s = Segment::new(m.start.x * sx, m.start.y * sy, m.end.x * sx, m.end.y * sy, m.score);
         // Finite displacements can still overflow f32 once added and scaled (found by fuzzing).
         if !(s.start.is_finite() && s.end.is_finite()) {
             return Err(Error::NonFinite(format!(
@@ -161,33 +181,9 @@ pub fn decode(maps: &Maps, cfg: &DecodeConfig) -> Result<Vec<Segment>> {
                 m.start, m.end, cfg.scale
             )));
         }
-        scaled.push(s);
-    }
-    if let Some(image) = gray {
-        // One after another: in parallel (rayon), Detector's decoding ran slower beside ONNX
-        // Runtime's threads, which spin for a while after each run.
-        let on_image = |(m, s): (&Segment, Segment)| -> Segment {
-            let len = m.length();
-            if !(2.0..=reach_limit).contains(&len) {
-                return s;
-            }
-            // The reaches, map pixels across and along the segment, in image pixels; their time
-            // grows with them, and beyond a few map pixels the edge is another line's.
-            let u = glam::DVec2::new((m.end.x - m.start.x) as f64, (m.end.y - m.start.y) as f64) / len as f64;
-            let to_image = |v: glam::DVec2| glam::DVec2::new(v.x * sx as f64, v.y * sy as f64).length();
-            let (r, mut s) = (&cfg.refine, s);
-            if r.edge_px > 0.0 {
-                s = edge(s, image, r.edge_px.min(EDGE_MAX_PX) as f64 * to_image(glam::DVec2::new(-u.y, u.x)));
-            }
-            if r.edge_extend_px > 0.0 {
-                s = edge_extend(s, image, r.edge_extend_px.min(EDGE_MAX_PX) as f64 * to_image(u));
-            }
-            s
-        };
-        scaled = kept.iter().zip(scaled).map(on_image).collect();
-    }
-    let mut out = Vec::with_capacity(scaled.len());
-    for mut s in scaled {
+        if let Some(image) = gray {
+            s = on_image(image, &m, s);
+        }
         if cfg.clip && !(inside(s.start) && inside(s.end)) {
             // The root point lies inside the image, but both displacements can point out of it.
             match s.clipped(bw, bh) {

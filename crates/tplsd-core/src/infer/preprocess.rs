@@ -361,7 +361,8 @@ pub fn tplsd_lighting(rgb: &mut [f32], w: usize, h: usize) {
 }
 
 /// The gray image `(H, W)` of `image`: the mean of its red, green and blue values, 0 to 255
-/// (alpha ignored), what [`Refine::edge_px`](crate::Refine::edge_px) looks for edges in.
+/// (alpha ignored), what [`Refine::edge_px`](crate::Refine::edge_px) and
+/// [`Refine::edge_extend_px`](crate::Refine::edge_extend_px) look for edges in.
 pub fn gray(image: &DynamicImage) -> Array2<f32> {
     let (w, h) = (image.width() as usize, image.height() as usize);
     let mean_of = |raw: &[u8], c: usize| -> Array2<f32> {
