@@ -76,7 +76,7 @@ pub(crate) fn decode_config(
 }
 
 /// decode(root, disp, line=None, preset=None, options=None, image=None) -> (lines (N, 4), scores (N,));
-/// `image` an array as `Detector.detect_array` takes, for `refine.edge_px`.
+/// `image` an array as `Detector.detect_array` takes, for `refine.edge_px` and `refine.edge_extend_px`.
 #[pyfunction]
 #[pyo3(signature = (root, disp, line=None, preset=None, options=None, image=None))]
 pub(crate) fn decode<'py>(
