@@ -110,6 +110,17 @@ def align(seg, line, half, span=0.4, along=9, across=7, max_turn_deg=15.0):
     return [np.float32(v) for v in (*(c - dirn * L / 2), *(c + dirn * L / 2))]
 
 
+def _gray_at(gray, p):
+    """``gray`` at point p (pixel (c, r) the value at (c + 0.5, r + 0.5)), bilinear, clamped to the border."""
+    h, w = gray.shape
+    x, y = min(max(p[0] - 0.5, 0.0), w - 1.0), min(max(p[1] - 0.5, 0.0), h - 1.0)
+    x0, y0 = int(math.floor(x)), int(math.floor(y))
+    x1, y1 = min(x0 + 1, w - 1), min(y0 + 1, h - 1)
+    fx, fy = x - x0, y - y0
+    g = lambda r, c: float(gray[r, c])
+    return (1 - fy) * ((1 - fx) * g(y0, x0) + fx * g(y0, x1)) + fy * ((1 - fx) * g(y1, x0) + fx * g(y1, x1))
+
+
 def edge(seg, gray, reach, span=0.4, along=9, step=0.25, sigma=1.0, max_turn_deg=15.0):
     """Segment [x1, y1, x2, y2] (image pixels, float32) turned and moved onto the edge of ``gray``
     (pixel (c, r) the value at (c + 0.5, r + 0.5); bilinear, clamped to the border): at ``along``
@@ -130,15 +141,6 @@ def edge(seg, gray, reach, span=0.4, along=9, step=0.25, sigma=1.0, max_turn_deg
     u = (b - a) / L
     n = np.array([-u[1], u[0]])
     m = (a + b) / 2
-    h, w = gray.shape
-
-    def value(p):
-        x, y = min(max(p[0] - 0.5, 0.0), w - 1.0), min(max(p[1] - 0.5, 0.0), h - 1.0)
-        x0, y0 = int(math.floor(x)), int(math.floor(y))
-        x1, y1 = min(x0 + 1, w - 1), min(y0 + 1, h - 1)
-        fx, fy = x - x0, y - y0
-        g = lambda r, c: float(gray[r, c])
-        return (1 - fy) * ((1 - fx) * g(y0, x0) + fx * g(y0, x1)) + fy * ((1 - fx) * g(y1, x0) + fx * g(y1, x1))
 
     e = int(math.ceil(3 * sigma / step)) + 1
     kernel = [math.exp(-0.5 * ((i - (e - 1)) * step / sigma) ** 2) for i in range(2 * e - 1)]
@@ -152,7 +154,7 @@ def edge(seg, gray, reach, span=0.4, along=9, step=0.25, sigma=1.0, max_turn_deg
         prof = []
         for k in range(last + 1 + 2 * e):
             p = m + n * ((k - half - e) * step) + u * t
-            prof.append(value(p))
+            prof.append(_gray_at(gray, p))
         smooth = []  # smooth[i] at profile index i + e - 1
         for i0 in range(len(prof) - len(kernel) + 1):
             acc = 0.0
@@ -195,17 +197,6 @@ def edge(seg, gray, reach, span=0.4, along=9, step=0.25, sigma=1.0, max_turn_deg
     d = u * math.cos(turn) + n * math.sin(turn)
     mid = m + n * c
     return [np.float32(v) for v in (*(mid - d * L / 2), *(mid + d * L / 2))]
-
-
-def _gray_at(gray, p):
-    """``gray`` at point p (pixel (c, r) the value at (c + 0.5, r + 0.5)), bilinear, clamped to the border."""
-    h, w = gray.shape
-    x, y = min(max(p[0] - 0.5, 0.0), w - 1.0), min(max(p[1] - 0.5, 0.0), h - 1.0)
-    x0, y0 = int(math.floor(x)), int(math.floor(y))
-    x1, y1 = min(x0 + 1, w - 1), min(y0 + 1, h - 1)
-    fx, fy = x - x0, y - y0
-    g = lambda r, c: float(gray[r, c])
-    return (1 - fy) * ((1 - fx) * g(y0, x0) + fx * g(y0, x1)) + fy * ((1 - fx) * g(y1, x0) + fx * g(y1, x1))
 
 
 def edge_extend(seg, gray, reach, step=0.5, share=0.5, sigma=1.0, profile_step=0.5, span=0.4, along=9):

@@ -111,6 +111,40 @@ pub(super) fn align(seg: Segment, line: &ArrayView2<f32>, logits: bool, half: f3
     Segment::new(p.x, p.y, q.x, q.y, seg.score)
 }
 
+/// Weighted least squares of offset `o = c0 + c1 t` across a segment at points `t` along it: the
+/// fit [`snap`] and [`edge`] put a segment on.
+#[derive(Default)]
+struct LineFit {
+    sw: f64,
+    st: f64,
+    stt: f64,
+    so: f64,
+    sto: f64,
+    count: usize,
+}
+
+impl LineFit {
+    fn add(&mut self, t: f64, o: f64, w: f64) {
+        self.sw += w;
+        self.st += w * t;
+        self.stt += w * t * t;
+        self.so += w * o;
+        self.sto += w * t * o;
+        self.count += 1;
+    }
+
+    /// `(c0, c1)`; `None` from fewer than 3 points, or when the sums' determinant is NaN or not
+    /// above `min_det` (the points' `t` too close together to give a slope).
+    fn solve(&self, min_det: f64) -> Option<(f64, f64)> {
+        let det = self.sw * self.stt - self.st * self.st;
+        if self.count < 3 || self.sw.is_nan() || self.sw <= 0.0 || det.is_nan() || det <= min_det {
+            return None;
+        }
+        let c1 = (self.sw * self.sto - self.st * self.so) / det;
+        Some(((self.so - c1 * self.st) / self.sw, c1))
+    }
+}
+
 /// `seg` (map pixels) moved sideways onto the line map's ridge; see [`DecodeConfig::snap`].
 /// Unchanged when the segment is shorter than 4 map pixels, when fewer than 3 of its sample
 /// points see a ridge inside the reach (a maximum that is not at either end of the offsets), or
@@ -127,8 +161,7 @@ pub(super) fn snap(seg: Segment, line: &ArrayView2<f32>, logits: bool, reach: f3
     let n = glam::DVec2::new(-u.y, u.x);
     let k = ((len / 2.0).floor() as usize).max(6);
     let (t0, t1) = (SNAP_MARGIN * len, (1.0 - SNAP_MARGIN) * len);
-    // Weighted least squares of offset = c0 + c1 t: sums of w, w t, w t^2, w o, w t o (w = value^2).
-    let (mut sw, mut st, mut stt, mut so, mut sto, mut count) = (0.0, 0.0, 0.0, 0.0, 0.0, 0);
+    let mut fit = LineFit::default(); // weighted by the ridge's value squared
     for i in 0..k {
         let t = t0 + i as f64 * (t1 - t0) / (k - 1) as f64;
         let p = a + u * t;
@@ -142,21 +175,9 @@ pub(super) fn snap(seg: Segment, line: &ArrayView2<f32>, logits: bool, reach: f3
         let (y0, y1, y2) = (bilinear(line, c - n, logits), vm, bilinear(line, c + n, logits));
         let den = y0 - 2.0 * y1 + y2;
         let frac = if den.abs() > 1e-12 { (0.5 * (y0 - y2) / den).clamp(-0.5, 0.5) } else { 0.0 };
-        let o = om + frac;
-        let wt = y1 * y1;
-        sw += wt;
-        st += wt * t;
-        stt += wt * t * t;
-        so += wt * o;
-        sto += wt * t * o;
-        count += 1;
+        fit.add(t, om + frac, y1 * y1);
     }
-    let det = sw * stt - st * st;
-    if count < 3 || det.is_nan() || det <= 0.0 {
-        return seg;
-    }
-    let c1 = (sw * sto - st * so) / det;
-    let c0 = (so - c1 * st) / sw;
+    let Some((c0, c1)) = fit.solve(0.0) else { return seg };
     let (s0, s1) = (c0, c0 + c1 * len);
     if s0.is_nan() || s1.is_nan() || s0.abs() > reach || s1.abs() > reach {
         return seg;
@@ -260,7 +281,7 @@ pub(super) fn edge(seg: Segment, image: Gray, reach: f64) -> Segment {
         return seg; // flat, or NaN in the image
     }
     let sign = total.signum();
-    let (mut sw, mut st, mut stt, mut so, mut sto, mut found) = (0.0, 0.0, 0.0, 0.0, 0.0, 0);
+    let mut fit = LineFit::default(); // weighted by the derivative squared
     for (i, &t) in ts.iter().enumerate() {
         let g = |j: usize| (grads[i * (last + 1) + j] * sign).max(0.0);
         let mut jm = 0;
@@ -277,21 +298,9 @@ pub(super) fn edge(seg: Segment, image: Gray, reach: f64) -> Segment {
         if den.is_nan() || den >= 0.0 {
             continue; // no peak (a plateau)
         }
-        let o = (jm as f64 - half as f64) * EDGE_STEP + 0.5 * (y0 - y2) / den * EDGE_STEP;
-        let wt = y1 * y1;
-        sw += wt;
-        st += wt * t;
-        stt += wt * t * t;
-        so += wt * o;
-        sto += wt * t * o;
-        found += 1;
+        fit.add(t, (jm as f64 - half as f64) * EDGE_STEP + 0.5 * (y0 - y2) / den * EDGE_STEP, y1 * y1);
     }
-    let det = sw * stt - st * st;
-    if found < 3 || sw.is_nan() || sw <= 0.0 || det.is_nan() || det <= 1e-9 {
-        return seg;
-    }
-    let slope = (sw * sto - st * so) / det;
-    let offset = (so - slope * st) / sw;
+    let Some((offset, slope)) = fit.solve(1e-9) else { return seg };
     let turn = slope.atan();
     if !turn.is_finite() || !offset.is_finite() || turn.abs() > EDGE_MAX_TURN_DEG.to_radians() {
         return seg;
