@@ -198,6 +198,18 @@ const EDGE_SIGMA: f64 = 1.0;
 /// The largest turn [`edge`] makes, in degrees.
 const EDGE_MAX_TURN_DEG: f64 = 15.0;
 
+/// The normalised Gaussian (standard deviation [`EDGE_SIGMA`]) [`edge`] smooths each profile
+/// with: `2 ext - 1` taps [`EDGE_STEP`] apart, `ext = ceil(3 sigma / step) + 1`. Made once, not
+/// per segment.
+static EDGE_KERNEL: std::sync::LazyLock<Vec<f64>> = std::sync::LazyLock::new(|| {
+    let ext = (3.0 * EDGE_SIGMA / EDGE_STEP).ceil() as usize + 1;
+    let k: Vec<f64> = (0..2 * ext - 1)
+        .map(|i| (-0.5 * ((i as f64 - (ext - 1) as f64) * EDGE_STEP / EDGE_SIGMA).powi(2)).exp())
+        .collect();
+    let sum: f64 = k.iter().sum();
+    k.into_iter().map(|v| v / sum).collect()
+});
+
 /// A gray image in row-major order, for [`edge`] and [`edge_extend`]'s many bilinear samples.
 #[derive(Clone, Copy)]
 pub(super) struct Gray<'a> {
@@ -248,14 +260,8 @@ pub(super) fn edge(seg: Segment, image: Gray, reach: f64) -> Segment {
     let m = (a + b) / 2.0;
     // The profile reaches `ext` steps further either side, so that the smoothing and the
     // derivative at the reach's ends see only sampled values.
-    let ext = (3.0 * EDGE_SIGMA / EDGE_STEP).ceil() as usize + 1;
-    let kernel: Vec<f64> = {
-        let k: Vec<f64> = (0..2 * ext - 1)
-            .map(|i| (-0.5 * ((i as f64 - (ext - 1) as f64) * EDGE_STEP / EDGE_SIGMA).powi(2)).exp())
-            .collect();
-        let sum: f64 = k.iter().sum();
-        k.into_iter().map(|v| v / sum).collect()
-    };
+    let kernel: &[f64] = &EDGE_KERNEL;
+    let ext = kernel.len().div_ceil(2);
     let count = last + 1 + 2 * ext; // profile offsets (k - half - ext) * step
     let mut profile = vec![0.0; count];
     let mut smooth = vec![0.0; count - 2 * (ext - 1)]; // smooth[i] is at profile index i + ext - 1
@@ -334,6 +340,9 @@ fn derivative_weights() -> Vec<f64> {
     w.into_iter().map(|v| v / norm).collect()
 }
 
+/// [`derivative_weights`], made once, not per segment.
+static DERIVATIVE_WEIGHTS: std::sync::LazyLock<Vec<f64>> = std::sync::LazyLock::new(derivative_weights);
+
 /// The image's derivative across a segment (unit normal `n`) at `p`, from `weights`
 /// ([`derivative_weights`]).
 fn derivative_across(image: Gray, p: glam::DVec2, n: glam::DVec2, weights: &[f64]) -> f64 {
@@ -362,11 +371,11 @@ pub(super) fn edge_extend(seg: Segment, image: Gray, reach: f64) -> Segment {
     let u = (b - a) / len;
     let n = glam::DVec2::new(-u.y, u.x);
     let m = (a + b) / 2.0;
-    let weights = derivative_weights();
+    let weights: &[f64] = &DERIVATIVE_WEIGHTS;
     let mut inside = [0.0; EDGE_ALONG];
     for (i, d) in inside.iter_mut().enumerate() {
         let t = (2.0 * i as f64 / (EDGE_ALONG - 1) as f64 - 1.0) * EDGE_SPAN * len;
-        *d = derivative_across(image, m + u * t, n, &weights);
+        *d = derivative_across(image, m + u * t, n, weights);
     }
     let total: f64 = inside.iter().sum();
     if total.is_nan() || total == 0.0 {
@@ -381,7 +390,7 @@ pub(super) fn edge_extend(seg: Segment, image: Gray, reach: f64) -> Segment {
     }
     let grown = |end: glam::DVec2, out: glam::DVec2| -> glam::DVec2 {
         let at = |k: usize| (k as f64 - half as f64) * EDGE_EXTEND_STEP;
-        let strength = |k: usize| (derivative_across(image, end + out * at(k), n, &weights) * sign).max(0.0);
+        let strength = |k: usize| (derivative_across(image, end + out * at(k), n, weights) * sign).max(0.0);
         let mut before = strength(0);
         if before < level {
             return end;
