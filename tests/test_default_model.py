@@ -165,3 +165,26 @@ def test_edge_refinement_on_the_default_models_maps_equals_the_reference(shared)
         same, _ = tplsd.decode(root, disp, line, **{**spec, "refine": {**spec["refine"], "edge_px": 0.4}}, image=image)
         np.testing.assert_array_equal(r.lines, same)
 
+
+
+def test_the_default_model_quantizes_with_the_default_modules(tmp_path, capsys):
+    """tplsd quantize on the packaged model with its defaults (MODEL_CARD.md, "Faster on a CPU: 8
+    bits"): the 13 convolutions of the decoder and the heads' 3 x 3 layers in 8 bits, the spec
+    kept, smaller, and the maps near the float model's on the example scene. Calibrated here on the
+    example scene alone, for speed (its own numbers are measured with 32 training photos)."""
+    import numpy as np
+    from conftest import require
+
+    require("onnx")
+    out = tmp_path / "fast.onnx"
+    assert main(["quantize", str(tplsd.default_model_path()), str(out), str(EXAMPLES / "room.png")]) == 0
+    assert "13 convolutions of decoder, line_head.0, root_head.1, root_head.2, disp_head.1, disp_head.2" in \
+        capsys.readouterr().err
+    fast, ref = tplsd.Detector(out), tplsd.Detector(tplsd.default_model_path())
+    assert fast.spec == ref.spec and out.stat().st_size < 0.8 * tplsd.default_model_path().stat().st_size
+    a, b = fast.run(EXAMPLES / "room.png"), ref.run(EXAMPLES / "room.png")
+    for k in ("root", "disp", "line"):  # 2.8 / 2.2 / 2.6 % when written (a few outliers reach 7 to 8 %)
+        d = np.abs(a[k] - b[k])
+        assert d.max() > 0 and np.percentile(d, 99) < 0.05 * np.abs(b[k]).max(), k
+    n, m = len(fast(EXAMPLES / "room.png")), len(ref(EXAMPLES / "room.png"))
+    assert abs(n - m) <= 0.1 * m, (n, m)  # 62 against 63 when written

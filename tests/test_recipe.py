@@ -13,9 +13,11 @@ from conftest import require
 from tplsd.cli import main
 
 torch = require("torch")
+onnx = require("onnx")
 
 from tplsd.train.data import Augment, LineDataset, MixDataset, SynthDataset, hash_subset, make_sample  # noqa: E402
-from tplsd.train.recipe import blend_stages, load_recipe, split_by_name, stage_config  # noqa: E402
+from tplsd.train.recipe import (blend_stages, calibration_images, load_recipe, split_by_name,  # noqa: E402
+                                stage_config)
 
 
 @pytest.fixture()
@@ -254,6 +256,11 @@ blend = {{ first = 0.5, second = 0.5 }}
 family = "toy"
 [export.decode.refine]
 merge_px = 1.5
+[export.quantize]
+modules = ["decoder", "root_head.1"]
+source = "{{labels_train}}"
+images = "{{photos}}"
+count = 3
 """
     path = tmp_path / "toy.toml"
     path.write_text(text)
@@ -280,7 +287,17 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     assert any(not torch.equal(first[k], second[k]) for k in floats)
     for k in floats:
         torch.testing.assert_close(mean[k], (first[k] + second[k]) / 2, rtol=0, atol=1e-6)
-    assert json.loads((out / "export.json").read_text())["output"] == str(out / "model.onnx")
+    record = json.loads((out / "export.json").read_text())
+    assert record["output"] == str(out / "model.onnx")
+    # [export.quantize]: the float export kept beside it, the two modules' convolutions in 8 bits, calibrated on three
+    # of the training split's photos, the same three on every run
+    assert record["quantized"]["float"] == str(out / "model-float.onnx") and (out / "model-float.onnx").is_file()
+    assert len(record["quantized"]["calibration"]) == 3 and record["quantized"]["nodes"]
+    assert record["quantized"]["calibration"] == [str(p) for p in calibration_images(
+        {"source": str(out / "labels-train.json"), "images": str(photos), "count": 3})]
+    ops = {f: [n.op_type for n in onnx.load(str(out / f)).graph.node] for f in ("model.onnx", "model-float.onnx")}
+    assert "QuantizeLinear" in ops["model.onnx"] and "QuantizeLinear" not in ops["model-float.onnx"]
+    assert tplsd.Detector(out / "model.onnx").spec == tplsd.Detector(out / "model-float.onnx").spec
     ckpt = torch.load(out / "first" / "last.pt", map_location="cpu", weights_only=False)
     assert ckpt["step"] == 4 and ckpt["epoch"] == 2  # 8 samples / 4 per batch x 2 epochs, the first step kept
     # encoder_init loaded M-LSD's decoder too, and froze its batch norms with the encoder's

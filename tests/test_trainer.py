@@ -435,6 +435,99 @@ def test_folding_batch_norms_keeps_the_function_and_matches_the_exported_file(tm
     assert all(torch.allclose(mine[k].float(), theirs[k].float(), atol=1e-5) for k in mine)
 
 
+def test_quantizing_modules_keeps_the_rest_float_the_spec_and_the_maps_close(tmp_path):
+    """quantize_onnx puts the convolutions of the modules named, and those alone, in 8 bits (the
+    encoder stays float), keeps the spec, and the maps stay close to the float file's;
+    load_onnx_weights reads the quantized file back (its weights within half a step of the float
+    ones, the float modules exact); a module with no convolution or no images is an error."""
+    import onnx
+
+    from tplsd.train.export import export_onnx, load_onnx_weights
+    from tplsd.train.quantize import quantize_onnx
+    from tplsd.train.models import create_model
+
+    torch.manual_seed(0)
+    model = create_model("mobile-mlsd", input_size=64).eval()
+    for m in model.modules():  # batch norms of their own (the exporter shares equal initializers)
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.5, 2.0), m.weight.data.uniform_(0.5, 1.5)
+    export_onnx(model, tmp_path / "m.onnx", family="q", decode={"threshold": 0.3})
+    paths = []
+    for i in range(3):
+        img, _ = picture(90 + 10 * i, 80)
+        paths.append(tmp_path / f"{i}.png")
+        Image.fromarray(img).save(paths[-1])
+    nodes = quantize_onnx(tmp_path / "m.onnx", tmp_path / "q.onnx", ["decoder", "root_head.1"], paths)
+    graph = onnx.load(str(tmp_path / "q.onnx")).graph
+    made = {o: n for n in graph.node for o in n.output}
+    quantized = {n.name for n in graph.node if n.op_type == "Conv" and n.input[1] in made
+                 and made[n.input[1]].op_type == "DequantizeLinear"}
+    assert quantized == set(nodes) and len(nodes) == 9  # block12-15's two convs each, root_head.1's
+    scopes = {n.name: {p.key: p.value for p in n.metadata_props}["pkg.torch.onnx.name_scopes"] for n in graph.node
+              if n.op_type == "Conv"}
+    assert all("model.decoder." in scopes[n] or "model.root_head.1" in scopes[n] for n in nodes)
+    assert not any("model.encoder." in scopes[n] for n in quantized)
+    det, ref = tplsd.Detector(tmp_path / "q.onnx"), tplsd.Detector(tmp_path / "m.onnx")
+    assert det.spec == ref.spec and det.spec["decode"]["threshold"] == 0.3
+    img, _ = picture()
+    got, want = det.run(img), ref.run(img)
+    for k in ("root", "disp", "line"):
+        err = np.abs(got[k] - want[k]).max() / (np.abs(want[k]).max() + 1e-9)
+        assert 0 < err < 0.05, (k, err)  # changed (quantized), and by little
+    back, exact = create_model("mobile-mlsd", input_size=64), create_model("mobile-mlsd", input_size=64)
+    assert load_onnx_weights(back, tmp_path / "q.onnx") == load_onnx_weights(exact, tmp_path / "m.onnx")
+    b, e = back.state_dict(), exact.state_dict()
+    w = "decoder.block13.conv1.0.weight"
+    step = e[w].abs().flatten(1).amax(1) / 63  # 7-bit symmetric, per output channel
+    assert not torch.equal(b[w], e[w]) and bool(((b[w] - e[w]).abs().flatten(1).amax(1) <= step / 2 + 1e-7).all())
+    assert all(torch.equal(b[k], e[k]) for k in e if k.startswith("encoder."))
+    with pytest.raises(ValueError, match="no convolution in module.*'nope'"):
+        quantize_onnx(tmp_path / "m.onnx", tmp_path / "x.onnx", ["decoder", "nope"], paths)
+    with pytest.raises(ValueError, match="calibration images"):
+        quantize_onnx(tmp_path / "m.onnx", tmp_path / "x.onnx", ["decoder"], [])
+    (tmp_path / "bad.png").write_bytes(b"not an image")
+    with pytest.raises(ValueError, match="calibration image .*bad.png"):
+        quantize_onnx(tmp_path / "m.onnx", tmp_path / "x.onnx", ["decoder"], [paths[0], tmp_path / "bad.png"])
+
+
+def test_cli_quantize(tmp_path, capsys):
+    """tplsd quantize: the modules given, calibrated on --count of the images (evenly spaced in name
+    order, folders searched), the spec kept; bad input is a message and status 2, never a traceback."""
+    from tplsd.train.export import export_onnx
+    from tplsd.train.models import create_model
+    from tplsd.train.quantize import evenly_spaced
+
+    torch.manual_seed(0)
+    export_onnx(create_model("mobile-mlsd", input_size=64).eval(), tmp_path / "m.onnx", family="q")
+    (tmp_path / "imgs" / "sub").mkdir(parents=True)
+    for i in range(5):
+        img, _ = picture(80 + 7 * i, 70)
+        Image.fromarray(img).save(tmp_path / "imgs" / ("sub" if i % 2 else "") / f"{i}.png")
+    assert evenly_spaced(list("abcde"), 2) == ["a", "c"] and evenly_spaced(list("abc"), 3) == list("abc")
+    out = tmp_path / "q.onnx"
+    assert main(["quantize", str(tmp_path / "m.onnx"), str(out), str(tmp_path / "imgs"), "--count", "2",
+                 "--modules", "decoder,root_head.1"]) == 0
+    assert "9 convolutions of decoder, root_head.1 in 8 bits, calibrated on 2 images" in capsys.readouterr().err
+    assert tplsd.Detector(out).spec == tplsd.Detector(tmp_path / "m.onnx").spec
+    args = [str(tmp_path / "m.onnx"), str(tmp_path / "x.onnx")]
+    assert main(["quantize", *args, str(tmp_path / "imgs"), "--modules", "decoder,nope"]) == 2
+    assert "no convolution in module(s) 'nope'" in capsys.readouterr().err
+    assert main(["quantize", *args, str(tmp_path / "nowhere")]) == 2
+    assert "no such file or folder: " + str(tmp_path / "nowhere") in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert main(["quantize", *args, str(tmp_path / "empty")]) == 2
+    assert "no images found" in capsys.readouterr().err
+    (tmp_path / "junk.onnx").write_bytes(b"junk")
+    assert main(["quantize", str(tmp_path / "junk.onnx"), str(tmp_path / "x.onnx"), str(tmp_path / "imgs")]) == 2
+    assert "junk.onnx: not a readable ONNX file" in capsys.readouterr().err
+    (tmp_path / "bad.png").write_bytes(b"not an image")
+    assert main(["quantize", *args, str(tmp_path / "bad.png")]) == 2
+    assert "calibration image " in capsys.readouterr().err
+    assert main(["quantize", str(tmp_path / "missing.onnx"), str(tmp_path / "x.onnx"), str(tmp_path / "imgs")]) == 2
+    assert "missing.onnx" in capsys.readouterr().err
+    assert not (tmp_path / "x.onnx").exists()
+
+
 def test_deformable_layers_factor_through_a_projection(tmp_path):
     """reduce_deformables: at full rank the network with projected deformable inputs computes what
     the full one does; at a lower rank, the factoring in the norm of the measured inputs keeps the

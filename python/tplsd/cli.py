@@ -449,6 +449,39 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_quantize(args: argparse.Namespace) -> int:
+    try:
+        import onnx  # noqa: F401
+    except ImportError:
+        print("tplsd quantize: needs onnx: pip install 'tplsd[train]' (or onnx alone)", file=sys.stderr)
+        return 2
+    from . import TplsdError
+    from .train.quantize import QUANTIZE_MODULES, evenly_spaced, quantize_onnx
+
+    problem = _output_file_error(args.output, "OUTPUT")
+    if problem:
+        print(f"tplsd quantize: {problem}", file=sys.stderr)
+        return 2
+    missing = [s for s in [args.model, *args.images] if not Path(s).exists()]
+    if missing:
+        print(f"tplsd quantize: no such file or folder: {', '.join(missing)}", file=sys.stderr)
+        return 2
+    images = _expand(args.images, recursive=True)
+    if not images:
+        print("tplsd quantize: no images found in " + " ".join(args.images), file=sys.stderr)
+        return 2
+    modules = args.modules.split(",") if args.modules else list(QUANTIZE_MODULES)
+    try:
+        chosen = evenly_spaced(images, min(args.count, len(images)))
+        nodes = quantize_onnx(args.model, args.output, modules, chosen, progress=True)
+    except (ValueError, TplsdError, OSError) as e:
+        print(f"tplsd quantize: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.output} ({Path(args.output).stat().st_size / 1e6:.1f} MB): {len(nodes)} convolutions of "
+          f"{', '.join(modules)} in 8 bits, calibrated on {len(chosen)} images", file=sys.stderr)
+    return 0
+
+
 def _cmd_synth(args: argparse.Namespace) -> int:
     from .synth import KINDS, write_dataset
 
@@ -583,6 +616,24 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--dynamic", action="store_true", help="dynamic batch and input size in the graph "
                                                           "(the spec still names one input size)")
     x.set_defaults(func=_cmd_export)
+
+    from .train.quantize import QUANTIZE_MODULES
+
+    qz = sub.add_parser("quantize", help="put a model's heavy convolutions in 8 bits, for CPU speed (needs onnx)",
+                        description="Write MODEL (an ONNX file from tplsd export, or the packaged default model) with "
+                                    "the convolutions of --modules in 8 bits (ONNX Runtime static quantization, QDQ; "
+                                    "weights per channel in 7 bits, activations calibrated on COUNT of IMAGES, evenly "
+                                    "spaced in name order; deterministic), the rest float, its spec kept. Check the "
+                                    "result on your own validation images (tools/validate_models.py): MODEL_CARD.md, "
+                                    "'Faster on a CPU: 8 bits', has the default model's numbers.")
+    qz.add_argument("model", help="ONNX model written by tplsd export (with its torch module names in the graph)")
+    qz.add_argument("output", help="ONNX file to write")
+    qz.add_argument("images", nargs="+", help="calibration image files or folders (searched recursively): photos like "
+                                              "those the model will see, not your test set")
+    qz.add_argument("--count", type=_positive_int, default=32, help="calibration images to use (default 32)")
+    qz.add_argument("--modules", help="comma list of the network's modules to quantize (default, for mobile-mlsd "
+                                      "networks such as the default model: " + ",".join(QUANTIZE_MODULES) + ")")
+    qz.set_defaults(func=_cmd_quantize)
 
     y = sub.add_parser("synth", help="render synthetic scenes with line ground truth",
                        description="Render synthetic man-made scenes with exact, occlusion-aware line ground truth: "

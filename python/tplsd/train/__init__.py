@@ -6,6 +6,7 @@ tensorboard).
 - :mod:`tplsd.train.data`: datasets (synthetic, Wireframe, YorkUrban) and augmentation;
 - :mod:`tplsd.train.trainer`: the loop behind ``tplsd train`` (configs, checkpoints, DDP);
 - :mod:`tplsd.train.export`: ONNX export with the model's spec in its metadata;
+- :mod:`tplsd.train.quantize`: 8-bit convolutions for CPU speed (``tplsd quantize``; needs onnx, not torch);
 - :mod:`tplsd.train.recipe`: a whole training (teacher labels, stages, export) in one file.
 """
 

@@ -80,6 +80,7 @@ def load_onnx_weights(model, path: os.PathLike) -> List[str]:
     except Exception as e:  # protobuf decode errors, truncated files
         raise ValueError(f"{path}: not a readable ONNX file ({type(e).__name__}: {str(e)[:200]})") from None
     weights = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    _dequantize_weights(graph, weights)
     # The exporter names most weights after the parameters ("model.<param>"), but it shares one
     # initializer among equal tensors and leaves zero biases out: find those through the nodes.
     named = {}
@@ -132,6 +133,35 @@ def load_onnx_weights(model, path: os.PathLike) -> List[str]:
         raise ValueError(f"{path} does not fit the configured model: " + "; ".join(parts))
     model.load_state_dict(new)
     return folded
+
+
+def _dequantize_weights(graph, weights: dict) -> None:
+    """A file from :func:`quantize_onnx` keeps its quantized convolutions' weights and biases as
+    integers behind ``DequantizeLinear``: put their float values back under the names the float
+    export gave them, and the nodes' inputs back on those names, so that they read like the rest."""
+    renamed = {}
+    for node in graph.node:
+        if node.op_type != "DequantizeLinear" or not all(x in weights for x in node.input):
+            continue
+        q, scale = weights[node.input[0]].astype(np.float64), weights[node.input[1]].astype(np.float64)
+        zero = weights[node.input[2]].astype(np.float64) if len(node.input) > 2 else 0.0
+        axis = next((a.i for a in node.attribute if a.name == "axis"), 1)
+        if np.ndim(scale) == 1 and q.ndim > 1:  # per channel, along axis
+            shape = [1] * q.ndim
+            shape[axis] = -1
+            scale, zero = scale.reshape(shape), np.reshape(zero, shape) if np.ndim(zero) else zero
+        out = node.output[0]
+        name = out.removesuffix(_DQ_SUFFIX)
+        weights[name] = ((q - zero) * scale).astype(np.float32)
+        renamed[out] = name
+    for node in graph.node:
+        for i, x in enumerate(node.input):
+            if x in renamed:
+                node.input[i] = renamed[x]
+
+
+# How onnxruntime.quantization names the float value of a quantized weight.
+_DQ_SUFFIX = "_DequantizeLinear_Output"
 
 
 @torch.no_grad()

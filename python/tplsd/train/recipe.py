@@ -17,7 +17,10 @@
    :func:`blend_stages`), for example the mean of two runs from the same start.
 3. ``[export]``: the last stage's ``last.pt`` exported to ``OUT/model.onnx`` (or ``--export
    PATH``) with the decoding settings of ``[export.decode]`` and, with ``calibrate = true``, the
-   threshold at the best sF10 on the validation split.
+   threshold at the best sF10 on the validation split. With ``[export.quantize]`` (``modules``, the
+   network's module names; ``source``, a labels file, and ``images``, its folder; ``count``) the
+   float export is kept as ``OUT/model-float.onnx`` and the output has those modules' convolutions
+   in 8 bits, calibrated on ``count`` of those images (:func:`tplsd.train.quantize.quantize_onnx`).
 
 Strings may name ``{shared}`` (``--shared``), ``{out}``, ``{photos}`` (``label.images``),
 ``{labels_train}`` and ``{labels_val}``.
@@ -250,6 +253,7 @@ def _finished(last: Path, cfg: Dict[str, Any]) -> bool:
 def run_export(recipe: Dict[str, Any], out_dir: Path, export: Optional[str] = None) -> Path:
     """Step 3: the last stage's weights as an ONNX model with the recipe's decoding."""
     from .export import export_onnx
+    from .quantize import quantize_onnx
     from ..codec import _over
     from .trainer import calibrate_threshold, load_checkpoint
 
@@ -263,7 +267,28 @@ def run_export(recipe: Dict[str, Any], out_dir: Path, export: Optional[str] = No
     if ex.get("input_size"):
         model.cfg.input_size = int(ex["input_size"])
     path = Path(export or ex.get("output") or out_dir / "model.onnx")
-    spec = export_onnx(model, path, family=ex.get("family"), decode=decode)
-    (out_dir / "export.json").write_text(json.dumps({"output": str(path), "spec": spec}, indent=1))
+    quant = ex.get("quantize")
+    float_path = out_dir / "model-float.onnx" if quant else path
+    spec = export_onnx(model, float_path, family=ex.get("family"), decode=decode)
+    record: Dict[str, Any] = {"output": str(path), "spec": spec}
+    if quant:
+        images = calibration_images(quant)
+        nodes = quantize_onnx(float_path, path, list(quant["modules"]), images, progress=True)
+        record["quantized"] = {"float": str(float_path), "nodes": nodes, "calibration": [str(p) for p in images]}
+        print(f"quantized {len(nodes)} convolutions of {', '.join(quant['modules'])} to 8 bits "
+              f"(calibrated on {len(images)} images)", file=sys.stderr)
+    (out_dir / "export.json").write_text(json.dumps(record, indent=1))
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)", file=sys.stderr)
     return path
+
+
+def calibration_images(quant: Dict[str, Any]) -> List[Path]:
+    """``[export.quantize]``'s calibration images: ``count`` of the photos its labels file
+    (``source``, under ``images``) names, evenly spaced in file-name order (the same every run)."""
+    from .quantize import evenly_spaced
+
+    names = sorted(r["filename"] for r in json.loads(Path(quant["source"]).read_text()))
+    try:
+        return [Path(quant["images"]) / n for n in evenly_spaced(names, int(quant.get("count", 32)))]
+    except ValueError as e:
+        raise ValueError(f"[export.quantize] count: {e} in {quant['source']}") from None

@@ -1,0 +1,99 @@
+"""8-bit convolutions for CPU speed: :func:`quantize_onnx` behind ``tplsd quantize`` and a recipe's
+``[export.quantize]``. Needs onnx (the ``train`` extra) and ONNX Runtime's quantization tools, not torch."""
+
+from __future__ import annotations
+
+import ast
+import logging
+import os
+import sys
+import warnings
+from typing import List, Sequence
+
+# The modules of a `mobile-mlsd` network that quantize_onnx puts in 8 bits by default: the U-Net decoder and the heads'
+# 3 x 3 layers (MODEL_CARD.md, "Faster on a CPU: 8 bits"). Its encoder in 8 bits loses accuracy and runs no faster in
+# ONNX Runtime; the deformable layers and the output layers stay float.
+QUANTIZE_MODULES = ("decoder", "line_head.0", "root_head.1", "root_head.2", "disp_head.1", "disp_head.2")
+
+
+def evenly_spaced(items: Sequence, count: int) -> list:
+    """``count`` of ``items`` (in their order) evenly spaced: the same ones on every run."""
+    if not 0 < count <= len(items):
+        raise ValueError(f"cannot take {count} of {len(items)} images")
+    step = len(items) / count
+    return [items[int(i * step)] for i in range(count)]
+
+
+def quantize_onnx(src: os.PathLike, dst: os.PathLike, modules: Sequence[str], images: Sequence[os.PathLike], *,
+                  progress: bool = False) -> List[str]:
+    """Write ``src`` (a file from :func:`tplsd.train.export.export_onnx`, the packaged default model say) to ``dst``
+    with the convolutions of ``modules`` (module names of the exported network, as in its state
+    dict: ``"decoder"``, ``"root_head.1"``; :data:`QUANTIZE_MODULES` for ``mobile-mlsd``) in 8-bit
+    integers, the rest float; the spec stays. ONNX Runtime's static quantization, QDQ: weights per
+    output channel, symmetric in 7 bits (``reduce_range``, ONNX Runtime's advice for x86 CPUs
+    without VNNI, whose 8-bit multiply-add can saturate 16-bit sums with full 8-bit weights),
+    activations unsigned 8 bits over their range (MinMax) on ``images``, preprocessed as the
+    detector does. Deterministic for the same images.
+    Returns the names of the quantized nodes; ``ValueError`` names a module with no convolution or
+    an image that cannot be read."""
+    import onnx
+    from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
+                                          quantize_static)
+
+    from ..detector import Detector
+
+    src, dst = os.fspath(src), os.fspath(dst)
+    try:
+        model = onnx.load(src)
+    except Exception as e:  # a missing file, protobuf decode errors
+        raise ValueError(f"{src}: not a readable ONNX file ({type(e).__name__}: {str(e)[:200]})") from None
+    nodes, found = [], set()
+    for node in model.graph.node:
+        meta = {p.key: p.value for p in node.metadata_props}
+        scopes = ast.literal_eval(meta.get("pkg.torch.onnx.name_scopes", "[]"))
+        for m in modules:  # scopes run "model", "model.<module>", ... (the export wraps the network as "model")
+            if node.op_type == "Conv" and any(s == f"model.{m}" or s.startswith(f"model.{m}.") for s in scopes):
+                nodes.append(node.name)
+                found.add(m)
+    if missing := [m for m in modules if m not in found]:
+        raise ValueError(f"{src}: no convolution in module(s) {', '.join(map(repr, missing))}")
+    if not images:
+        raise ValueError("quantize_onnx needs calibration images")
+    from tqdm import tqdm
+
+    from .. import TplsdError
+
+    det = Detector(src)
+    bar = tqdm(total=len(images), desc="calibrate", unit="img", disable=not progress, file=sys.stderr)
+
+    class Inputs(CalibrationDataReader):
+        def __init__(self):
+            self.left = iter(images)
+
+        def get_next(self):
+            p = next(self.left, None)
+            if p is None:
+                return None
+            try:
+                x = det.preprocess(p)
+            except (TplsdError, OSError) as e:
+                raise ValueError(f"calibration image {p}: {e}") from None
+            bar.update()
+            return {det.spec["input_name"]: x}
+
+    logging.disable(logging.WARNING)  # its advice to run its own model pre-processing first, on the root logger
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            quantize_static(src, dst, Inputs(), quant_format=QuantFormat.QDQ, per_channel=True, reduce_range=True,
+                            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                            op_types_to_quantize=["Conv"], nodes_to_quantize=nodes,
+                            calibrate_method=CalibrationMethod.MinMax)
+    finally:
+        logging.disable(logging.NOTSET)
+        bar.close()
+    out = onnx.load(dst)
+    del out.metadata_props[:]
+    out.metadata_props.extend(model.metadata_props)  # the spec
+    onnx.save(out, dst)
+    return nodes
