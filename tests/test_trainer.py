@@ -316,6 +316,44 @@ def test_an_onnx_teacher_teaches_in_training(tmp_path, mlsd_dir):
               progress=False)
 
 
+def test_fake_quantized_convolutions_train_and_resume_exactly(tmp_path):
+    """model.fake_quant: the modules' plain convolutions compute in 8 bits (inputs over a moving
+    range, weights in 7 bits per channel) with gradients, the state dict is the float network's,
+    the checkpoint keeps the ranges, and a resumed run gives the same weights as a straight one."""
+    from tplsd.train.models import create_model, fake_quantize, quant_ranges
+
+    torch.manual_seed(0)
+    m = create_model("mobile-mlsd", input_size=64)
+    keys = list(m.state_dict())
+    x = torch.rand(2, 3, 64, 64) * 2 - 1
+    with torch.no_grad():
+        ref = m.eval()(x)
+    names = fake_quantize(m, ["decoder", "root_head.1"])
+    assert len(names) == 9 and all(n.startswith(("decoder.", "root_head.1.")) for n in names)
+    assert list(m.state_dict()) == keys and quant_ranges(m)[names[0]] == [0.0, 0.0]  # unseen until it trains
+    sum(v.float().mean() for v in m.train()(x).values()).backward()
+    assert m.get_submodule(names[0]).weight.grad.abs().sum() > 0
+    low, high = quant_ranges(m)[names[0]]
+    assert low <= 0 <= high and high > low
+    with torch.no_grad():
+        got = m.eval()(x)
+        again = m(x)  # eval mode: the ranges stay
+    assert quant_ranges(m)[names[0]] == [low, high] and all(torch.equal(got[k], again[k]) for k in got)
+    assert all(0 < float((got[k] - ref[k]).abs().max()) < 0.05 for k in got)
+    with pytest.raises(ValueError, match="no convolution in module.*'nope'"):
+        fake_quantize(create_model("mobile-mlsd", input_size=64), ["nope"])
+    net = ["model.name='mobile-mlsd'", "model.input_size=64", "model.fake_quant=['decoder']"]
+    torch.manual_seed(0)
+    train(small(2, *net), tmp_path / "a", progress=False)
+    train(small(1, *net), tmp_path / "b", progress=False)
+    train(small(2, *net), tmp_path / "b", resume=tmp_path / "b" / "last.pt", progress=False)
+    a, b = (torch.load(tmp_path / d / "last.pt", map_location="cpu", weights_only=False) for d in "ab")
+    assert a["quant_ranges"] and a["quant_ranges"] == b["quant_ranges"]
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    model, _ = load_checkpoint(tmp_path / "a" / "last.pt")  # a float network, as export reads it
+    assert not quant_ranges(model)
+
+
 def test_mid_epoch_checkpoint_resumes_at_its_batch(tmp_path):
     """run.max_steps stops mid-epoch with a checkpoint; the resumed run does the remaining batches
     and ends with the same weights as an uninterrupted run."""

@@ -639,6 +639,49 @@ def create_model(name: str = "tiny", **overrides) -> TPLSD:
     return TPLSD(cfg)
 
 
+def fake_quantize(model: nn.Module, modules: List[str]) -> List[str]:
+    """Train ``model`` for the 8-bit file :func:`tplsd.train.quantize.quantize_onnx` makes of it:
+    each plain ``Conv2d`` in ``modules`` (the same module names) computes from its input rounded to
+    8 bits over its range (a moving average of each batch's minimum and maximum, kept fixed in
+    eval mode) and its weights rounded to 7 bits per output channel, with straight-through
+    gradients. State dicts are unchanged (the ranges are buffers outside them; :func:`quant_ranges`
+    reads them for a checkpoint). Returns the convolutions' names; ``ValueError`` names a module
+    with none."""
+    import types
+
+    found: Dict[str, List[str]] = {m: [] for m in modules}
+    for name, conv in model.named_modules():
+        for m in modules:
+            if type(conv) is nn.Conv2d and (name == m or name.startswith(m + ".")):
+                found[m].append(name)
+                conv.register_buffer("quant_range", torch.zeros(2), persistent=False)  # (low, high); 0, 0: unseen
+                conv.forward = types.MethodType(_fake_quant_forward, conv)  # type: ignore[method-assign]
+    if missing := [m for m, names in found.items() if not names]:
+        raise ValueError(f"fake_quant: no convolution in module(s) {', '.join(map(repr, missing))}")
+    return [n for names in found.values() for n in names]
+
+
+def quant_ranges(model: nn.Module) -> Dict[str, List[float]]:
+    """The input ranges of :func:`fake_quantize`'s convolutions, by module name."""
+    return {n: m.quant_range.tolist() for n, m in model.named_modules() if hasattr(m, "quant_range")}
+
+
+def _fake_quant_forward(self: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
+    x = x.float()
+    r = cast(torch.Tensor, self.quant_range)
+    if self.training:
+        with torch.no_grad():
+            seen = torch.stack([x.min().clamp(max=0), x.max().clamp(min=0)])
+            r.copy_(seen if r[1] <= r[0] else 0.99 * r + 0.01 * seen)
+    scale = ((r[1] - r[0]) / 255).clamp(min=1e-8)
+    zero = torch.round(-r[0] / scale).clamp(0, 255).to(torch.int32)
+    x = torch.fake_quantize_per_tensor_affine(x, scale, zero, 0, 255)
+    w = self.weight.float()
+    step = (w.detach().abs().flatten(1).amax(1) / 63).clamp(min=1e-12)
+    w = torch.fake_quantize_per_channel_affine(w, step, torch.zeros_like(step, dtype=torch.int32), 0, -63, 63)
+    return self._conv_forward(x, w, self.bias)
+
+
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 

@@ -37,7 +37,7 @@ from .data import Augment, EpochSampler, LineDataset, MixDataset, SynthDataset, 
 from .export import fold_batchnorms, freeze_batchnorms, load_onnx_weights
 from .losses import distill_loss, tplsd_loss
 from .models import (TPLSD, MlsdDecoder, MlsdTiny, OnnxTeacher, create_model, deformable_moments, factor_decoder,
-                     pretrained_parts, reduce_deformables)
+                     fake_quantize, pretrained_parts, quant_ranges, reduce_deformables)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -50,9 +50,10 @@ from . import CONFIG_DIR, list_configs, read_toml  # noqa: F401  (list_configs: 
 DEFAULTS: Dict[str, Dict[str, Any]] = {
     # init: a checkpoint or exported ONNX file to fine-tune; encoder_init: M-LSD tiny's .pth for a
     # `mobile` network's encoder (and a `mobile-mlsd` one's decoder too; REFERENCE 2b), with their
-    # batch norms frozen if freeze_encoder_bn
+    # batch norms frozen if freeze_encoder_bn; fake_quant: module names whose convolutions train in
+    # 8 bits, as tplsd quantize will run them (models.fake_quantize; the checkpoint stays float)
     "model": {"name": "tiny", "input_size": 320, "options": {}, "init": "", "encoder_init": "",
-              "freeze_encoder_bn": False},
+              "freeze_encoder_bn": False, "fake_quant": []},
     "data": {
         "train": "synth",  # "synth", or annotations readable by tplsd.io.load_ground_truth
         "train_images": "",  # image folder for the annotations (default: beside them)
@@ -544,6 +545,11 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
             frozen += [n for n, m in model.named_modules()
                        if n.startswith(pretrained) and isinstance(m, torch.nn.BatchNorm2d)]
     freeze_batchnorms(model, frozen)  # folded ones from an ONNX init: their statistics are not real
+    if cfg["model"]["fake_quant"]:
+        fake_quantize(model, list(cfg["model"]["fake_quant"]))
+        if resume is not None:  # the ranges, as they were: an exact resume
+            for name, r in ckpt.get("quant_ranges", {}).items():
+                model.get_submodule(name).quant_range.copy_(torch.tensor(r))
     net = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local] if cuda else None)
@@ -574,7 +580,7 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
     def state(e, b):
         return {"config": cfg, "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                 "scaler": scaler.state_dict(), "epoch": e, "batch": b, "step": step, "best": best,
-                "torch_rng": torch.get_rng_state(), "frozen_bn": frozen}
+                "torch_rng": torch.get_rng_state(), "frozen_bn": frozen, "quant_ranges": quant_ranges(model)}
 
     epochs = int(cfg["optim"]["epochs"])
     from tqdm.auto import tqdm
