@@ -298,6 +298,12 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     ops = {f: [n.op_type for n in onnx.load(str(out / f)).graph.node] for f in ("model.onnx", "model-float.onnx")}
     assert "QuantizeLinear" in ops["model.onnx"] and "QuantizeLinear" not in ops["model-float.onnx"]
     assert tplsd.Detector(out / "model.onnx").spec == tplsd.Detector(out / "model-float.onnx").spec
+    # a mistyped or missing [export.quantize] setting is found when the recipe loads, before any training
+    for bad, message in (("count = 3", "unknown setting 'module'"), ('modules = ["decoder", "root_head.1"]', "needs 'modules'")):
+        text = recipe.read_text().replace(bad, 'module = "decoder"' if bad.startswith("count") else "")
+        (tmp_path / "bad.toml").write_text(text)
+        with pytest.raises(ValueError, match=message):
+            load_recipe(str(tmp_path / "bad.toml"), shared=str(shared), out=str(out), labels_train="t", labels_val="v")
     ckpt = torch.load(out / "first" / "last.pt", map_location="cpu", weights_only=False)
     assert ckpt["step"] == 4 and ckpt["epoch"] == 2  # 8 samples / 4 per batch x 2 epochs, the first step kept
     # encoder_init loaded M-LSD's decoder too, and froze its batch norms with the encoder's

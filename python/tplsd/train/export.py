@@ -136,7 +136,7 @@ def load_onnx_weights(model, path: os.PathLike) -> List[str]:
 
 
 def _dequantize_weights(graph, weights: dict) -> None:
-    """A file from :func:`quantize_onnx` keeps its quantized convolutions' weights and biases as
+    """A file from :func:`tplsd.train.quantize.quantize_onnx` keeps its quantized convolutions' weights and biases as
     integers behind ``DequantizeLinear``: put their float values back under the names the float
     export gave them, and the nodes' inputs back on those names, so that they read like the rest."""
     renamed = {}

@@ -48,6 +48,13 @@ def load_recipe(name_or_path: str, **places: str) -> Dict[str, Any]:
     if unknown or not recipe.get("stage"):
         raise ValueError(f"{path}: a recipe has [label], [[stage]] (at least one) and [export]"
                          + (f"; unknown table {unknown[0]!r}" if unknown else ""))
+    quant = recipe.get("export", {}).get("quantize")  # checked now, not after the training
+    if quant is not None:
+        if unknown := sorted(set(quant) - {"modules", "source", "images", "count"}):
+            raise ValueError(f"{path}: [export.quantize]: unknown setting {unknown[0]!r}; known: modules, source, "
+                             "images, count")
+        if missing := sorted({"modules", "source", "images"} - set(quant)):
+            raise ValueError(f"{path}: [export.quantize] needs {missing[0]!r}")
     if "images" in recipe.get("label", {}):
         places.setdefault("photos", str(recipe["label"]["images"]).format(**places))
     return _fill(recipe, places, str(path))
