@@ -654,7 +654,8 @@ def fake_quantize(model: nn.Module, modules: List[str]) -> List[str]:
         for m in modules:
             if type(conv) is nn.Conv2d and (name == m or name.startswith(m + ".")):
                 found[m].append(name)
-                conv.register_buffer("quant_range", torch.zeros(2), persistent=False)  # (low, high); 0, 0: unseen
+                # (low, high); 0, 0: unseen. Under torchrun each process keeps its own (rank 0's are checkpointed).
+                conv.register_buffer("quant_range", torch.zeros(2, device=conv.weight.device), persistent=False)
                 conv.forward = types.MethodType(_fake_quant_forward, conv)  # type: ignore[method-assign]
     if missing := [m for m, names in found.items() if not names]:
         raise ValueError(f"fake_quant: no convolution in module(s) {', '.join(map(repr, missing))}")
