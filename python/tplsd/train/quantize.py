@@ -11,8 +11,8 @@ import warnings
 from typing import List, Sequence
 
 # The modules of a `mobile-mlsd` network that quantize_onnx puts in 8 bits by default: the U-Net decoder and the heads'
-# 3 x 3 layers (MODEL_CARD.md, "Faster on a CPU: 8 bits"). Its encoder in 8 bits loses accuracy and runs no faster in
-# ONNX Runtime; the deformable layers and the output layers stay float.
+# 3 x 3 layers (MODEL_CARD.md, "Faster on a CPU: 8 bits"). Its encoder in 8 bits loses accuracy and takes the speed
+# back in ONNX Runtime (depthwise layers); the deformable layers and the output layers stay float.
 QUANTIZE_MODULES = ("decoder", "line_head.0", "root_head.1", "root_head.2", "disp_head.1", "disp_head.2")
 
 
