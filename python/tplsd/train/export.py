@@ -13,6 +13,7 @@ import torch
 
 from .. import _core
 from ..codec import _over
+from .quantize import read_onnx
 
 
 class _Outputs(torch.nn.Module):
@@ -71,14 +72,10 @@ def load_onnx_weights(model, path: os.PathLike) -> List[str]:
     such a batch norm comes back as the identity plus the folded bias, so the model computes what
     the file does in eval mode. Returns the names of those batch norms: their statistics are not
     the network's own, and fine-tuning should keep them frozen (:func:`tplsd.train.trainer.train` does)."""
-    import onnx
     from onnx import numpy_helper
 
     path = os.fspath(path)
-    try:
-        graph = onnx.load(path).graph
-    except Exception as e:  # protobuf decode errors, truncated files
-        raise ValueError(f"{path}: not a readable ONNX file ({type(e).__name__}: {str(e)[:200]})") from None
+    graph = read_onnx(path).graph
     weights = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
     _dequantize_weights(graph, weights)
     # The exporter names most weights after the parameters ("model.<param>"), but it shares one

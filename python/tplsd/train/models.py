@@ -649,10 +649,12 @@ def fake_quantize(model: nn.Module, modules: List[str]) -> List[str]:
     with none."""
     import types
 
+    from .quantize import in_module
+
     found: Dict[str, List[str]] = {m: [] for m in modules}
     for name, conv in model.named_modules():
         for m in modules:
-            if type(conv) is nn.Conv2d and (name == m or name.startswith(m + ".")):
+            if type(conv) is nn.Conv2d and in_module(name, m):
                 found[m].append(name)
                 # (low, high); 0, 0: unseen. Under torchrun each process keeps its own (rank 0's are checkpointed).
                 conv.register_buffer("quant_range", torch.zeros(2, device=conv.weight.device), persistent=False)

@@ -16,6 +16,22 @@ from typing import List, Sequence
 QUANTIZE_MODULES = ("decoder", "line_head.0", "root_head.1", "root_head.2", "disp_head.1", "disp_head.2")
 
 
+def in_module(name: str, module: str) -> bool:
+    """Whether the module named ``name`` (a state-dict style name, ``"decoder.0.conv"``) is ``module`` or inside it: the
+    one rule :func:`quantize_onnx` and :func:`tplsd.train.models.fake_quantize` pick their convolutions by."""
+    return name == module or name.startswith(module + ".")
+
+
+def read_onnx(path: os.PathLike):
+    """``onnx.load`` with one message for a missing, truncated or foreign file: ``ValueError`` naming it."""
+    import onnx
+
+    try:
+        return onnx.load(os.fspath(path))
+    except Exception as e:  # a missing file, protobuf decode errors
+        raise ValueError(f"{os.fspath(path)}: not a readable ONNX file ({type(e).__name__}: {str(e)[:200]})") from None
+
+
 def evenly_spaced(items: Sequence, count: int) -> list:
     """``count`` of ``items`` (in their order) evenly spaced: the same ones on every run."""
     if not 0 < count <= len(items):
@@ -43,16 +59,13 @@ def quantize_onnx(src: os.PathLike, dst: os.PathLike, modules: Sequence[str], im
     from ..detector import Detector
 
     src, dst = os.fspath(src), os.fspath(dst)
-    try:
-        model = onnx.load(src)
-    except Exception as e:  # a missing file, protobuf decode errors
-        raise ValueError(f"{src}: not a readable ONNX file ({type(e).__name__}: {str(e)[:200]})") from None
+    model = read_onnx(src)
     nodes, found = [], set()
     for node in model.graph.node:
         meta = {p.key: p.value for p in node.metadata_props}
         scopes = ast.literal_eval(meta.get("pkg.torch.onnx.name_scopes", "[]"))
         for m in modules:  # scopes run "model", "model.<module>", ... (the export wraps the network as "model")
-            if node.op_type == "Conv" and any(s == f"model.{m}" or s.startswith(f"model.{m}.") for s in scopes):
+            if node.op_type == "Conv" and any(in_module(s, f"model.{m}") for s in scopes):
                 nodes.append(node.name)
                 found.add(m)
     if missing := [m for m in modules if m not in found]:
@@ -92,8 +105,9 @@ def quantize_onnx(src: os.PathLike, dst: os.PathLike, modules: Sequence[str], im
     finally:
         logging.disable(logging.NOTSET)
         bar.close()
+    # quantize_static keeps the spec but adds an "onnx.infer" entry of its own: keep exactly the float file's metadata.
     out = onnx.load(dst)
     del out.metadata_props[:]
-    out.metadata_props.extend(model.metadata_props)  # the spec
+    out.metadata_props.extend(model.metadata_props)
     onnx.save(out, dst)
     return nodes
