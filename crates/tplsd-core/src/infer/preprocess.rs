@@ -366,9 +366,11 @@ pub fn tplsd_lighting(rgb: &mut [f32], w: usize, h: usize) {
 pub fn gray(image: &DynamicImage) -> Array2<f32> {
     let (w, h) = (image.width() as usize, image.height() as usize);
     let mean_of = |raw: &[u8], c: usize| -> Array2<f32> {
+        // The mean of three 8-bit values by their sum (0 to 765, exact in f32): a table, not a division per pixel.
+        let third: Vec<f32> = (0..=765u16).map(|s| s as f32 / 3.0).collect();
         let px = raw
             .chunks_exact(c)
-            .map(|p| if c >= 3 { (p[0] as f32 + p[1] as f32 + p[2] as f32) / 3.0 } else { p[0] as f32 });
+            .map(|p| if c >= 3 { third[(p[0] as u16 + p[1] as u16 + p[2] as u16) as usize] } else { p[0] as f32 });
         Array2::from_shape_vec((h, w), px.collect()).expect("w * h pixels")
     };
     match image {
@@ -451,6 +453,28 @@ fn lay_out<T: Copy>(
 mod tests {
     use super::*;
     use image::{GrayImage, Luma, Rgb, RgbImage};
+
+    #[test]
+    fn gray_is_the_mean_of_red_green_and_blue_for_every_8_bit_layout() {
+        // One pixel for each sum of the three values, 0 to 765.
+        let split = |s: u32| {
+            let r = s.min(255);
+            let g = (s - r).min(255);
+            Rgb([r as u8, g as u8, (s - r - g) as u8])
+        };
+        let rgb = RgbImage::from_fn(766, 1, |x, _| split(x));
+        let expected = Array2::from_shape_fn((1, 766), |(_, c)| {
+            let p = rgb.get_pixel(c as u32, 0);
+            (p[0] as f32 + p[1] as f32 + p[2] as f32) / 3.0
+        });
+        let img = DynamicImage::ImageRgb8(rgb);
+        assert_eq!(gray(&img), expected);
+        assert_eq!(gray(&DynamicImage::ImageRgba8(img.to_rgba8())), expected);
+        let wide = gray(&DynamicImage::ImageRgb16(img.to_rgb16()));
+        assert!(wide.iter().zip(&expected).all(|(a, b)| (a - b).abs() < 1e-3), "16-bit images differ");
+        let la = DynamicImage::ImageLuma8(GrayImage::from_fn(4, 1, |x, _| Luma([60 * x as u8]))).to_luma_alpha8();
+        assert_eq!(gray(&DynamicImage::ImageLumaA8(la)).row(0).to_vec(), vec![0.0, 60.0, 120.0, 180.0]);
+    }
 
     #[test]
     fn area_shrink_averages_blocks() {
