@@ -293,14 +293,17 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     # of the training split's photos, the same three on every run
     assert record["quantized"]["float"] == str(out / "model-float.onnx") and (out / "model-float.onnx").is_file()
     assert len(record["quantized"]["calibration"]) == 3 and record["quantized"]["nodes"]
+    assert record["quantized"]["method"] == "percentile"  # the default calibration
     assert record["quantized"]["calibration"] == [str(p) for p in calibration_images(
         {"source": str(out / "labels-train.json"), "images": str(photos), "count": 3})]
     ops = {f: [n.op_type for n in onnx.load(str(out / f)).graph.node] for f in ("model.onnx", "model-float.onnx")}
     assert "QuantizeLinear" in ops["model.onnx"] and "QuantizeLinear" not in ops["model-float.onnx"]
     assert tplsd.Detector(out / "model.onnx").spec == tplsd.Detector(out / "model-float.onnx").spec
     # a mistyped or missing [export.quantize] setting is found when the recipe loads, before any training
-    for bad, message in (("count = 3", "unknown setting 'module'"), ('modules = ["decoder", "root_head.1"]', "needs 'modules'")):
-        text = recipe.read_text().replace(bad, 'module = "decoder"' if bad.startswith("count") else "")
+    for bad, new, message in (("count = 3", 'module = "decoder"', "unknown setting 'module'"),
+                              ('modules = ["decoder", "root_head.1"]', "", "needs 'modules'"),
+                              ("count = 3", 'calibration = "kl"', "calibration 'kl': one of percentile, minmax")):
+        text = recipe.read_text().replace(bad, new)
         (tmp_path / "bad.toml").write_text(text)
         with pytest.raises(ValueError, match=message):
             load_recipe(str(tmp_path / "bad.toml"), shared=str(shared), out=str(out), labels_train="t", labels_val="v")

@@ -519,6 +519,20 @@ def test_quantizing_modules_keeps_the_rest_float_the_spec_and_the_maps_close(tmp
     step = e[w].abs().flatten(1).amax(1) / 63  # 7-bit symmetric, per output channel
     assert not torch.equal(b[w], e[w]) and bool(((b[w] - e[w]).abs().flatten(1).amax(1) <= step / 2 + 1e-7).all())
     assert all(torch.equal(b[k], e[k]) for k in e if k.startswith("encoder."))
+    # Percentile ranges (the default) cut the ends of each activation's values: never wider than its whole range.
+    quantize_onnx(tmp_path / "m.onnx", tmp_path / "mm.onnx", ["decoder", "root_head.1"], paths, calibration="minmax")
+
+    def activation_scales(path):
+        g = onnx.load(str(path)).graph
+        init = {t.name: onnx.numpy_helper.to_array(t) for t in g.initializer}
+        return {n.input[0]: float(init[n.input[1]]) for n in g.node
+                if n.op_type == "QuantizeLinear" and n.input[0] not in init}
+
+    pct, whole = activation_scales(tmp_path / "q.onnx"), activation_scales(tmp_path / "mm.onnx")
+    assert pct.keys() == whole.keys() and len(pct) >= 9
+    assert all(pct[k] <= whole[k] * (1 + 1e-6) for k in pct) and any(pct[k] < whole[k] * 0.999 for k in pct)
+    with pytest.raises(ValueError, match="calibration 'kl': one of percentile, minmax"):
+        quantize_onnx(tmp_path / "m.onnx", tmp_path / "x.onnx", ["decoder"], paths, calibration="kl")
     with pytest.raises(ValueError, match="no convolution in module.*'nope'"):
         quantize_onnx(tmp_path / "m.onnx", tmp_path / "x.onnx", ["decoder", "nope"], paths)
     with pytest.raises(ValueError, match="calibration images"):
@@ -545,8 +559,14 @@ def test_cli_quantize(tmp_path, capsys):
     out = tmp_path / "q.onnx"
     assert main(["quantize", str(tmp_path / "m.onnx"), str(out), str(tmp_path / "imgs"), "--count", "2",
                  "--modules", "decoder,root_head.1"]) == 0
-    assert "9 convolutions of decoder, root_head.1 in 8 bits, calibrated on 2 images" in capsys.readouterr().err
+    printed = capsys.readouterr()
+    assert "9 convolutions of decoder, root_head.1 in 8 bits, calibrated (percentile) on 2 images" in printed.err
+    assert printed.out == ""  # ONNX Runtime's own prints stay out of stdout
     assert tplsd.Detector(out).spec == tplsd.Detector(tmp_path / "m.onnx").spec
+    assert main(["quantize", str(tmp_path / "m.onnx"), str(tmp_path / "mm.onnx"), str(tmp_path / "imgs"), "--count",
+                 "2", "--modules", "decoder,root_head.1", "--calibration", "minmax"]) == 0
+    assert "calibrated (minmax) on 2 images" in capsys.readouterr().err
+    assert (tmp_path / "mm.onnx").read_bytes() != out.read_bytes()
     args = [str(tmp_path / "m.onnx"), str(tmp_path / "x.onnx")]
     assert main(["quantize", *args, str(tmp_path / "imgs"), "--modules", "decoder,nope"]) == 2
     assert "no convolution in module(s) 'nope'" in capsys.readouterr().err

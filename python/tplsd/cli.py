@@ -473,12 +473,12 @@ def _cmd_quantize(args: argparse.Namespace) -> int:
     modules = args.modules.split(",") if args.modules else list(QUANTIZE_MODULES)
     try:
         chosen = evenly_spaced(images, min(args.count, len(images)))
-        nodes = quantize_onnx(args.model, args.output, modules, chosen, progress=True)
+        nodes = quantize_onnx(args.model, args.output, modules, chosen, calibration=args.calibration, progress=True)
     except (ValueError, TplsdError, OSError) as e:
         print(f"tplsd quantize: {e}", file=sys.stderr)
         return 2
     print(f"wrote {args.output} ({Path(args.output).stat().st_size / 1e6:.1f} MB): {len(nodes)} convolutions of "
-          f"{', '.join(modules)} in 8 bits, calibrated on {len(chosen)} images", file=sys.stderr)
+          f"{', '.join(modules)} in 8 bits, calibrated ({args.calibration}) on {len(chosen)} images", file=sys.stderr)
     return 0
 
 
@@ -617,7 +617,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                           "(the spec still names one input size)")
     x.set_defaults(func=_cmd_export)
 
-    from .train.quantize import QUANTIZE_MODULES
+    from .train.quantize import CALIBRATIONS, QUANTIZE_MODULES
 
     qz = sub.add_parser("quantize", help="put a model's heavy convolutions in 8 bits, for CPU speed (needs onnx)",
                         description="Write MODEL (an ONNX file from tplsd export, or the packaged default model) with "
@@ -633,6 +633,9 @@ def build_parser() -> argparse.ArgumentParser:
     qz.add_argument("--count", type=_positive_int, default=32, help="calibration images to use (default 32)")
     qz.add_argument("--modules", help="comma list of the network's modules to quantize (default, for mobile-mlsd "
                                       "networks such as the default model: " + ",".join(QUANTIZE_MODULES) + ")")
+    qz.add_argument("--calibration", choices=CALIBRATIONS, default=CALIBRATIONS[0],
+                    help="each activation's 8-bit range: the middle 99.99%% of its values on the images (percentile, "
+                         "the default) or all of them (minmax)")
     qz.set_defaults(func=_cmd_quantize)
 
     y = sub.add_parser("synth", help="render synthetic scenes with line ground truth",

@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import ast
+import contextlib
+import io
 import logging
 import os
 import sys
@@ -14,6 +16,12 @@ from typing import List, Sequence
 # 3 x 3 layers (MODEL_CARD.md, "Faster on a CPU: 8 bits"). Its encoder in 8 bits loses accuracy and takes the speed
 # back in ONNX Runtime (depthwise layers); the deformable layers and the output layers stay float.
 QUANTIZE_MODULES = ("decoder", "line_head.0", "root_head.1", "root_head.2", "disp_head.1", "disp_head.2")
+# How quantize_onnx finds each activation's 8-bit range on the calibration images: "percentile" (the range of the
+# middle 99.99% of its values, 0.005% cut at each end: ONNX Runtime's Percentile calibration, 2,048-bin histograms) or
+# "minmax" (its whole range). On the default model's training and validation photos the percentile ranges lost less
+# to the rounding (MODEL_CARD.md, "Faster on a CPU: 8 bits").
+CALIBRATIONS = ("percentile", "minmax")
+PERCENTILE = 99.99
 
 
 def in_module(name: str, module: str) -> bool:
@@ -41,23 +49,25 @@ def evenly_spaced(items: Sequence, count: int) -> list:
 
 
 def quantize_onnx(src: os.PathLike, dst: os.PathLike, modules: Sequence[str], images: Sequence[os.PathLike], *,
-                  progress: bool = False) -> List[str]:
+                  calibration: str = "percentile", progress: bool = False) -> List[str]:
     """Write ``src`` (a file from :func:`tplsd.train.export.export_onnx`, the packaged default model say) to ``dst``
     with the convolutions of ``modules`` (module names of the exported network, as in its state
     dict: ``"decoder"``, ``"root_head.1"``; :data:`QUANTIZE_MODULES` for ``mobile-mlsd``) in 8-bit
     integers, the rest float; the spec stays. ONNX Runtime's static quantization, QDQ: weights per
     output channel, symmetric in 7 bits (``reduce_range``, ONNX Runtime's advice for x86 CPUs
     without VNNI, whose 8-bit multiply-add can saturate 16-bit sums with full 8-bit weights),
-    activations unsigned 8 bits over their range (MinMax) on ``images``, preprocessed as the
-    detector does. Deterministic for the same images.
-    Returns the names of the quantized nodes; ``ValueError`` names a module with no convolution or
-    an image that cannot be read."""
+    activations unsigned 8 bits over their range on ``images``, preprocessed as the detector does
+    (``calibration``: one of :data:`CALIBRATIONS`). Deterministic for the same images.
+    Returns the names of the quantized nodes; ``ValueError`` names a module with no convolution,
+    an unknown calibration or an image that cannot be read."""
     import onnx
     from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
                                           quantize_static)
 
     from ..detector import Detector
 
+    if calibration not in CALIBRATIONS:
+        raise ValueError(f"calibration {calibration!r}: one of {', '.join(CALIBRATIONS)}")
     src, dst = os.fspath(src), os.fspath(dst)
     model = read_onnx(src)
     nodes, found = [], set()
@@ -94,14 +104,17 @@ def quantize_onnx(src: os.PathLike, dst: os.PathLike, modules: Sequence[str], im
             bar.update()
             return {det.spec["input_name"]: x}
 
+    percentile = calibration == "percentile"
+    method = CalibrationMethod.Percentile if percentile else CalibrationMethod.MinMax
     logging.disable(logging.WARNING)  # its advice to run its own model pre-processing first, on the root logger
     try:
-        with warnings.catch_warnings():
+        # ONNX Runtime prints its histogram settings to stdout, which stays the caller's.
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
             warnings.simplefilter("ignore")
             quantize_static(src, dst, Inputs(), quant_format=QuantFormat.QDQ, per_channel=True, reduce_range=True,
                             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                            op_types_to_quantize=["Conv"], nodes_to_quantize=nodes,
-                            calibrate_method=CalibrationMethod.MinMax)
+                            op_types_to_quantize=["Conv"], nodes_to_quantize=nodes, calibrate_method=method,
+                            extra_options={"CalibPercentile": PERCENTILE} if percentile else {})
     finally:
         logging.disable(logging.NOTSET)
         bar.close()

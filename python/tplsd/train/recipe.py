@@ -20,7 +20,8 @@
    threshold at the best sF10 on the validation split. With ``[export.quantize]`` (``modules``, the
    network's module names; ``source``, a labels file, and ``images``, its folder; ``count``) the
    float export is kept as ``OUT/model-float.onnx`` and the output has those modules' convolutions
-   in 8 bits, calibrated on ``count`` of those images (:func:`tplsd.train.quantize.quantize_onnx`).
+   in 8 bits, calibrated on ``count`` of those images (``calibration``: ``"percentile"``, the
+   default, or ``"minmax"``; :func:`tplsd.train.quantize.quantize_onnx`).
 
 Strings may name ``{shared}`` (``--shared``), ``{out}``, ``{photos}`` (``label.images``),
 ``{labels_train}`` and ``{labels_val}``.
@@ -37,6 +38,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional
 
 from . import read_toml
+from .quantize import CALIBRATIONS
 
 RECIPE_DIR = Path(__file__).parent / "recipes"
 
@@ -50,9 +52,12 @@ def load_recipe(name_or_path: str, **places: str) -> Dict[str, Any]:
                          + (f"; unknown table {unknown[0]!r}" if unknown else ""))
     quant = recipe.get("export", {}).get("quantize")  # checked now, not after the training
     if quant is not None:
-        if unknown := sorted(set(quant) - {"modules", "source", "images", "count"}):
+        if unknown := sorted(set(quant) - {"modules", "source", "images", "count", "calibration"}):
             raise ValueError(f"{path}: [export.quantize]: unknown setting {unknown[0]!r}; known: modules, source, "
-                             "images, count")
+                             "images, count, calibration")
+        if quant.get("calibration", CALIBRATIONS[0]) not in CALIBRATIONS:
+            raise ValueError(f"{path}: [export.quantize] calibration {quant['calibration']!r}: one of "
+                             + ", ".join(CALIBRATIONS))
         if missing := sorted({"modules", "source", "images"} - set(quant)):
             raise ValueError(f"{path}: [export.quantize] needs {missing[0]!r}")
     if "images" in recipe.get("label", {}):
@@ -280,8 +285,11 @@ def run_export(recipe: Dict[str, Any], out_dir: Path, export: Optional[str] = No
     record: Dict[str, Any] = {"output": str(path), "spec": spec}
     if quant:
         images = calibration_images(quant)
-        nodes = quantize_onnx(float_path, path, list(quant["modules"]), images, progress=True)
-        record["quantized"] = {"float": str(float_path), "nodes": nodes, "calibration": [str(p) for p in images]}
+        calibration = quant.get("calibration", CALIBRATIONS[0])
+        nodes = quantize_onnx(float_path, path, list(quant["modules"]), images, calibration=calibration,
+                              progress=True)
+        record["quantized"] = {"float": str(float_path), "nodes": nodes, "calibration": [str(p) for p in images],
+                               "method": calibration}
         print(f"quantized {len(nodes)} convolutions of {', '.join(quant['modules'])} to 8 bits "
               f"(calibrated on {len(images)} images)", file=sys.stderr)
     (out_dir / "export.json").write_text(json.dumps(record, indent=1))
