@@ -10,7 +10,8 @@ spin for a while after each run, and a session run straight after another one's 
 those threads (measured here: both models about 2.2 times slower, and the ratio understated, 1.27
 against 1.42 for the two models run alone). Each time is the median over ``--rounds`` passes.
 Prints milliseconds per image, images per second and the ratio (issue target: at most 1.5 x
-M-LSD tiny 320).
+M-LSD tiny 320), and the ratio round by round (each round's two medians, adjacent passes under
+about the same load): their median and range, to show how much the machine moved it.
 """
 
 from __future__ import annotations
@@ -43,14 +44,20 @@ def main():
     peer = tplsd.Detector(shared / "models" / "mlsd" / "mlsd_tiny_320_maps.onnx", "mlsd", threads=args.threads)
     for img in images[:3]:  # warm-up
         ours(img), peer(img)
-    times = {"ours": [], "peer": []}
+    times: dict = {"ours": [], "peer": []}
+    rounds = []  # per round: (ours, peer) medians
     for r in range(args.rounds):
         order = (("ours", ours), ("peer", peer))
+        this = {}
         for key, det in order[:: 1 if r % 2 == 0 else -1]:
+            t_round = []
             for img in images:
                 t = time.perf_counter()
                 det(img)
-                times[key].append(time.perf_counter() - t)
+                t_round.append(time.perf_counter() - t)
+            times[key] += t_round
+            this[key] = statistics.median(t_round)
+        rounds.append(this["ours"] / this["peer"])
     med = {k: statistics.median(v) * 1e3 for k, v in times.items()}
     fam = ours.spec["family"]
     print(f"{len(images)} images x {args.rounds} rounds, ONNX Runtime threads {args.threads or 'default'}")
@@ -58,6 +65,8 @@ def main():
     print(f"{fam + ' ' + str(ours.input_size[0]):<28} {med['ours']:>9.1f} {1e3 / med['ours']:>9.1f}")
     print(f"{'M-LSD tiny 320':<28} {med['peer']:>9.1f} {1e3 / med['peer']:>9.1f}")
     print(f"ratio {med['ours'] / med['peer']:.2f} x M-LSD tiny 320 (target <= 1.5)")
+    print(f"per round: median {statistics.median(rounds):.2f}, {min(rounds):.2f} to {max(rounds):.2f} "
+          f"over {len(rounds)} rounds")
 
 
 if __name__ == "__main__":
