@@ -45,7 +45,7 @@ def main():
     for img in images[:3]:  # warm-up
         ours(img), peer(img)
     times: dict = {"ours": [], "peer": []}
-    rounds = []  # per round: (ours, peer) medians
+    rounds = []  # per round: our median over the images / the peer's
     for r in range(args.rounds):
         order = (("ours", ours), ("peer", peer))
         this = {}
