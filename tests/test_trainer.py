@@ -490,6 +490,10 @@ def test_quantizing_modules_keeps_the_rest_float_the_spec_and_the_maps_close(tmp
         if isinstance(m, torch.nn.BatchNorm2d):
             m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.5, 2.0), m.weight.data.uniform_(0.5, 1.5)
     export_onnx(model, tmp_path / "m.onnx", family="q", decode={"threshold": 0.3})
+    # the export names the modules (quantize_onnx reads them) but not this machine's paths: its bytes are the model's
+    raw = (tmp_path / "m.onnx").read_bytes()
+    assert b"pkg.torch.onnx.name_scopes" in raw and b"pkg.torch.onnx.stack_trace" not in raw
+    assert os.path.dirname(export_onnx.__code__.co_filename).encode() not in raw
     paths = []
     for i in range(3):
         img, _ = picture(90 + 10 * i, 80)

@@ -43,7 +43,8 @@ def export_onnx(model, path: os.PathLike, *, family: Optional[str] = None, decod
                 dynamic: bool = False) -> dict:
     """Export ``model`` (opset 19, torchvision's deformable conv as the standard ``DeformConv``
     op) to ``path`` at its input size, batch 1 (``dynamic``: any batch and input size), and store
-    its spec under the metadata key ``tplsd_spec``. Returns the spec."""
+    its spec under the metadata key ``tplsd_spec``; the nodes keep their module names but not the
+    exporter's record of this machine's Python stack, so the bytes depend on the model alone. Returns the spec."""
     import onnx
 
     model = model.eval()
@@ -60,6 +61,12 @@ def export_onnx(model, path: os.PathLike, *, family: Optional[str] = None, decod
                           external_data=False)  # one self-contained file, no PATH.data beside it
     spec = model_spec(model, family, decode)
     m = onnx.load(os.fspath(path))
+    for node in m.graph.node:
+        # The exporter records the Python stack of each node: this machine's paths and source lines, which would
+        # change a file's bytes with nothing it computes. The module names (name_scopes) stay: tplsd quantize reads them.
+        kept = [p for p in node.metadata_props if p.key != "pkg.torch.onnx.stack_trace"]
+        del node.metadata_props[:]
+        node.metadata_props.extend(kept)
     m.metadata_props.add(key="tplsd_spec", value=json.dumps(spec))
     onnx.save(m, os.fspath(path))
     return spec
