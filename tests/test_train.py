@@ -299,13 +299,13 @@ def test_mlsd_tiny_teaches_at_a_scale_in_the_students_map_pixels(mlsd_dir, mlsd5
     assert at2 > 50 and at2 > at1 + 10, (at2, at1)  # measured 58.6 and 45.9
 
 
-def test_an_onnx_teacher_gives_its_dense_maps_in_the_students_map_pixels(mlsd_dir, mlsd512):
+def test_an_onnx_teacher_gives_its_dense_maps_in_the_students_map_pixels(mlsd_dir, mlsd512, tmp_path):
     """OnnxTeacher runs a tri-point ONNX file through tplsd.Detector (its own input size) and returns
     maps as MlsdTiny.maps does: 128 x 128 for a 256 x 256 batch, displacements in those map pixels,
     endpoints in canonical order. With root_output it reads the dense root map before M-LSD's NMS;
     the room's segments decoded from it are close to the released M-LSD tiny 512's (sAP10 above
     50). Its scale is fixed by the file; a tensor not in the graph, or one that is not a single map, is
-    refused."""
+    refused, and an unreadable file is named."""
     from tplsd.train.models import MlsdTiny, OnnxTeacher
 
     img, x = _room(256)
@@ -326,6 +326,9 @@ def test_an_onnx_teacher_gives_its_dense_maps_in_the_students_map_pixels(mlsd_di
         teacher.maps(x, 1.6)
     with pytest.raises(ValueError, match="no tensor 'nope'"):
         OnnxTeacher(mlsd_dir / "mlsd_tiny_512_maps.onnx", "mlsd", root_output="nope")
+    (tmp_path / "junk.onnx").write_bytes(b"junk")
+    with pytest.raises(ValueError, match="junk.onnx: not a readable ONNX file"):
+        OnnxTeacher(tmp_path / "junk.onnx", "mlsd", root_output="Transpose__305:0")
     features = OnnxTeacher(mlsd_dir / "mlsd_tiny_512_maps.onnx", "mlsd", threads=2, root_output="Resize__203:0")
     with pytest.raises(ValueError, match="expected one root map and four displacement maps"):
         features.maps(x)  # the head's whole output (many channels), not one root map

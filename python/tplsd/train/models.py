@@ -412,7 +412,9 @@ class OnnxTeacher:
         if root_output:
             import onnx
 
-            graph = onnx.load(str(path))
+            from .quantize import read_onnx
+
+            graph = read_onnx(path)
             if not any(root_output in n.output for n in graph.graph.node):
                 raise ValueError(f"{path}: no tensor {root_output!r} in the graph (distill.root_output)")
             graph.graph.output.append(onnx.helper.make_empty_tensor_value_info(root_output))
