@@ -49,7 +49,7 @@ def evenly_spaced(items: Sequence, count: int) -> list:
 
 
 def quantize_onnx(src: os.PathLike, dst: os.PathLike, modules: Sequence[str], images: Sequence[os.PathLike], *,
-                  calibration: str = "percentile", progress: bool = False) -> List[str]:
+                  calibration: str = CALIBRATIONS[0], progress: bool = False) -> List[str]:
     """Write ``src`` (a file from :func:`tplsd.train.export.export_onnx`, the packaged default model say) to ``dst``
     with the convolutions of ``modules`` (module names of the exported network, as in its state
     dict: ``"decoder"``, ``"root_head.1"``; :data:`QUANTIZE_MODULES` for ``mobile-mlsd``) in 8-bit
@@ -57,7 +57,7 @@ def quantize_onnx(src: os.PathLike, dst: os.PathLike, modules: Sequence[str], im
     output channel, symmetric in 7 bits (``reduce_range``, ONNX Runtime's advice for x86 CPUs
     without VNNI, whose 8-bit multiply-add can saturate 16-bit sums with full 8-bit weights),
     activations unsigned 8 bits over their range on ``images``, preprocessed as the detector does
-    (``calibration``: one of :data:`CALIBRATIONS`). Deterministic for the same images.
+    (``calibration``: one of :data:`CALIBRATIONS`, the first the default). Deterministic for the same images.
     Returns the names of the quantized nodes; ``ValueError`` names a module with no convolution,
     an unknown calibration or an image that cannot be read."""
     import onnx
