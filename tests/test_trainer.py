@@ -644,7 +644,7 @@ def test_deformable_layers_factor_through_a_projection(tmp_path):
         reduce_deformables(full, plain)
         reduce_deformables(full, measured, moments)
         assert error(measured) < 0.9 * error(plain)
-    with pytest.raises(ValueError, match="needs a network without deform_in"):
+    with pytest.raises(ValueError, match="differ in deform_in alone"):
         reduce_deformables(full, create_model("tiny", input_size=64, head=4, deform_in=4))
 
     torch.save({"model": full.state_dict(), "config": {}}, tmp_path / "f.pt")
@@ -667,6 +667,25 @@ def test_deformable_layers_factor_through_a_projection(tmp_path):
     again = create_model("tiny", input_size=64, head=8, deform_in=4)
     assert init_weights(again, tmp_path / "r.pt") == []
     assert all(torch.equal(v, measured.state_dict()[k]) for k, v in again.state_dict().items())
+    # one with a projection of another width is factored again, through its projection: from the full-rank one
+    # (`exact`) the same start as from the network without a projection
+    outs = []
+    with torch.no_grad():
+        for src in (full, exact):
+            narrower = create_model("tiny", input_size=64, head=8, deform_in=2).eval()
+            reduce_deformables(src, narrower, moments)
+            outs.append(narrower(x))
+    assert all(torch.allclose(outs[0][k], outs[1][k], atol=1e-4, rtol=1e-4) for k in a)
+    narrower = create_model("tiny", input_size=64, head=8, deform_in=2)
+    frozen = init_weights(narrower, tmp_path / "r.pt", lambda: [x[:2], x[2:]])
+    assert narrower.disp_head[0][0].reduce.weight.shape == (2, cin, 1, 1) and "root_head.1.1" in frozen
+    with torch.no_grad():
+        measured_moments = deformable_moments(measured, [x[:2], x[2:]])
+        assert sorted(measured_moments) == sorted(moments)  # of the whole input, not of the projection
+        direct = create_model("tiny", input_size=64, head=8, deform_in=2).eval()
+        reduce_deformables(measured, direct, measured_moments)
+        got, want = narrower.eval()(x), direct(x)
+    assert all(torch.allclose(got[k], want[k], atol=1e-4, rtol=1e-4) for k in a)
 
 
 def test_the_decoder_factors_through_narrower_convs(tmp_path, monkeypatch):

@@ -727,15 +727,17 @@ def _run_hooked(model: nn.Module, batches, handles) -> None:
 @torch.no_grad()
 def reduce_deformables(full: "TPLSD", reduced: "TPLSD", moments: Optional[Dict[str, torch.Tensor]] = None) -> None:
     """Start ``reduced`` (``cfg.deform_in`` = r) from ``full``, the same network whose deformable
-    convs read their whole input: everything else is copied, and each deformable layer gets the
-    rank-r projection that best keeps what its offset conv and its deformable conv compute. The
+    convs read their whole input or another projection of it: everything else is copied, and each
+    deformable layer gets the rank-r projection that best keeps what its offset conv and its
+    deformable conv compute on the whole input (through ``full``'s projection, if it has one). The
     two filter banks, stacked as (outputs x taps) by input channels and each scaled to unit norm,
-    are factored by SVD; with ``moments`` (:func:`deformable_moments` of ``full``) in the norm
-    those inputs give them, else in the plain Frobenius norm. At r = the input width the result
-    is exact. ``ValueError`` if the two networks differ in anything else."""
-    if {**asdict(full.cfg), "deform_in": 0} != {**asdict(reduced.cfg), "deform_in": 0} or full.cfg.deform_in:
-        raise ValueError(f"reduce_deformables: needs a network without deform_in and the same with it, got "
-                         f"{full.cfg} / {reduced.cfg}")
+    are factored by SVD; with ``moments`` (:func:`deformable_moments` of ``full``: of the whole
+    input) in the norm those inputs give them, else in the plain Frobenius norm. At r = the input
+    width, or at least ``full``'s projection width, the result is exact. ``ValueError`` if the two
+    networks differ in anything else."""
+    if {**asdict(full.cfg), "deform_in": 0} != {**asdict(reduced.cfg), "deform_in": 0} or not reduced.cfg.deform_in:
+        raise ValueError(f"reduce_deformables: needs two networks that differ in deform_in alone, the second with it, "
+                         f"got {full.cfg} / {reduced.cfg}")
     mods = dict(reduced.named_modules())
     deform = {n for n, m in full.named_modules() if isinstance(m, Deformable)}
     missing = reduced.load_state_dict({k: v for k, v in full.state_dict().items() if k.rsplit(".", 2)[0] not in deform},
@@ -755,6 +757,9 @@ def reduce_deformables(full: "TPLSD", reduced: "TPLSD", moments: Optional[Dict[s
         else:
             root = inv = torch.eye(cin, dtype=torch.float64)
         banks = [src.conv.weight.double(), src.offset.weight.double()]
+        if src.reduce is not None:  # the filters on the whole input: through the projection, which has no bias
+            proj = src.reduce.weight.double().flatten(1)  # (its width, cin)
+            banks = [torch.einsum("orhw,rc->ochw", w, proj) for w in banks]
         rows = [w.permute(0, 2, 3, 1).reshape(-1, cin) for w in banks]  # (out x taps) by in
         stacked = torch.cat([m / m.norm() for m in rows]) @ root
         basis = torch.linalg.svd(stacked, full_matrices=False).Vh[:r].T  # (in, r), in the whitened space

@@ -26,7 +26,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Union, cast
+from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple, Union, cast
 
 import numpy as np
 import torch
@@ -195,7 +195,8 @@ def init_weights(model: torch.nn.Module, path: os.PathLike,
     that itself started from an ONNX file).
 
     A ``model`` with ``deform_in`` (a 1x1 projection before each deformable conv) starts from a
-    file without it by factoring each deformable layer (:func:`tplsd.train.models.reduce_deformables`),
+    file without it, or with a projection of another width, by factoring each deformable layer
+    (:func:`tplsd.train.models.reduce_deformables`),
     in the norm of what it reads on the batches ``inputs()`` returns (else the plain one); every
     batch norm that follows a convolution is then folded and frozen, from a checkpoint as from an
     exported file. A ``model`` with ``decoder_rank`` starts from a file without it the same way,
@@ -206,9 +207,9 @@ def init_weights(model: torch.nn.Module, path: os.PathLike,
         raise FileNotFoundError(f"model.init = {str(path)!r}: no such checkpoint or ONNX file")
     convs = _factored_convs(model)
     # The file's weights are read only where they decide how to start (a factoring below).
-    dims = _weight_dims(path) if convs or (isinstance(model, TPLSD) and model.cfg.deform_in) else {}
+    shapes = _weight_shapes(path) if convs or (isinstance(model, TPLSD) and model.cfg.deform_in) else {}
     # A factored conv's second module is its 1x1 conv (4-D weights), a full-rank one's its batch norm.
-    if convs and not any(dims.get(f"{c}.1.weight") == 4 for c in convs):
+    if convs and not any(len(shapes.get(f"{c}.1.weight", ())) == 4 for c in convs):
         # The file's decoder convs are at full rank: start from its network (batch norms folded and
         # frozen, as below) and factor them (models.factor_decoder) on what they compute on `inputs`.
         if inputs is None:
@@ -222,12 +223,13 @@ def init_weights(model: torch.nn.Module, path: os.PathLike,
               f"{before:.4f}, {after:.4f} after {FACTOR_STEPS} fitting steps", file=sys.stderr)
         moved = {f"{c}.1": f"{c}.2" for c in convs}  # a factored conv's batch norm comes after its 1x1 conv
         return [moved.get(n, n) for n in frozen]
-    if isinstance(model, TPLSD) and model.cfg.deform_in and "disp_head.0.0.reduce.weight" not in dims:
-        # The file's deformable convs read their whole input: start from its network, its batch norms
-        # folded and frozen as an exported file has them (so that a checkpoint and its export start
-        # the same), and factor each deformable layer through a projection (models.reduce_deformables),
-        # in the norm of the inputs it reads on `inputs`.
-        full = TPLSD(dataclasses.replace(model.cfg, deform_in=0))
+    width = shapes.get("disp_head.0.0.reduce.weight", (0,))[0]  # the file's projection (0: none)
+    if isinstance(model, TPLSD) and model.cfg.deform_in and shapes and width != model.cfg.deform_in:
+        # The file's deformable convs read their whole input, or another projection of it: start from its
+        # network, its batch norms folded and frozen as an exported file has them (so that a checkpoint and
+        # its export start the same), and factor each deformable layer through a projection of this width
+        # (models.reduce_deformables), in the norm of the inputs it reads on `inputs`.
+        full = TPLSD(dataclasses.replace(model.cfg, deform_in=width))
         frozen = init_weights(full, path)
         if path.suffix.lower() != ".onnx":
             frozen = list(dict.fromkeys(fold_batchnorms(full) + frozen))
@@ -266,17 +268,17 @@ def _first_images(data, count: int = 32, batch: int = 8) -> List[torch.Tensor]:
     return [cast(torch.Tensor, collate([data[i] for i in range(k, min(k + batch, n))])["image"]) for k in range(0, n, batch)]
 
 
-def _weight_dims(path: Path) -> Dict[str, int]:
+def _weight_shapes(path: Path) -> Dict[str, Tuple[int, ...]]:
     """The names of the weights in checkpoint or ONNX file ``path``, as the model's state dict
-    names them (an exported file's ``model.`` prefix dropped), each with its number of
-    dimensions; empty when it cannot be read (the loader then names the file and the error)."""
+    names them (an exported file's ``model.`` prefix dropped), each with its shape; empty when it
+    cannot be read (the loader then names the file and the error)."""
     try:
         if path.suffix.lower() == ".onnx":
             import onnx
 
-            return {t.name[len("model."):]: len(t.dims) for t in onnx.load(str(path)).graph.initializer
+            return {t.name[len("model."):]: tuple(t.dims) for t in onnx.load(str(path)).graph.initializer
                     if t.name.startswith("model.")}
-        return {k: v.dim() for k, v in read_checkpoint(path)["model"].items()}
+        return {k: tuple(v.shape) for k, v in read_checkpoint(path)["model"].items()}
     except Exception:
         return {}
 
