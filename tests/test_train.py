@@ -133,6 +133,47 @@ def test_exported_model_runs_from_rust_like_pytorch(name, options, tmp_path):
         assert np.abs(o[k].numpy() - r[k]).max() < 1e-4, k
 
 
+def test_export_rewrites_what_onnx_runtime_runs_slowly(tmp_path):
+    """export_onnx's cpu_rewrites on the packaged network's shape (mobile-mlsd with projections): the
+    heads' 3x3 convolutions to one channel become depthwise ones and a sum, the projections of a
+    concatenation one convolution per part, the batch norms after the DeformConvs fold into them;
+    the file keeps every exported weight under its name, so it loads back for fine-tuning and
+    computes what the network does, and nothing is left to rewrite."""
+    import onnx
+
+    from tplsd.train.export import cpu_rewrites, load_onnx_weights
+
+    torch.manual_seed(0)
+    m = create_model("mobile-mlsd", input_size=64, deform_in=8).eval()
+    for mod in m.modules():  # trained-looking statistics, so that a wrong fold would show
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.uniform_(-0.5, 0.5), mod.running_var.uniform_(0.5, 2.0), mod.weight.data.uniform_(0.5, 1.5)
+            mod.bias.data.uniform_(-0.2, 0.2)
+    export_onnx(m, tmp_path / "m.onnx")
+    g = onnx.load(tmp_path / "m.onnx").graph
+    ops = {n.output[0]: n.op_type for n in g.node}
+    names = [n.name for n in g.node]
+    assert sum(x.endswith("/depthwise") for x in names) == 2  # line_head.1, root_head.3
+    assert sum(x.endswith("/split") for x in names) == 2  # the two projections of features and line map
+    deform = [n for n in g.node if n.op_type == "DeformConv"]
+    assert len(deform) == 2 and all(n.input[3].endswith("/folded_bias") for n in deform)
+    assert not any(n.op_type == "BatchNormalization" and ops.get(n.input[0]) == "DeformConv" for n in g.node)
+    assert cpu_rewrites(onnx.load(tmp_path / "m.onnx")) == 0
+    weights = {t.name for t in g.initializer}
+    assert {f"model.{k}" for k in ("line_head.1.weight", "root_head.3.weight", "root_head.0.0.reduce.weight",
+                                   "disp_head.0.1.running_var")} <= weights
+    again = create_model("mobile-mlsd", input_size=64, deform_in=8).eval()
+    load_onnx_weights(again, tmp_path / "m.onnx")
+    det = tplsd.Detector(tmp_path / "m.onnx")
+    img = (np.random.default_rng(2).random((70, 90, 3)) * 255).astype(np.uint8)
+    x = torch.from_numpy(det.preprocess(img))
+    with torch.no_grad():
+        want, back = m(x), again(x)
+    r = det.run(img)
+    for k in ("root", "disp", "line"):
+        assert np.abs(want[k].numpy() - r[k]).max() < 1e-4 and torch.allclose(want[k], back[k], atol=1e-5), k
+
+
 S = 96
 
 

@@ -539,6 +539,9 @@ def test_quantizing_modules_keeps_the_rest_float_the_spec_and_the_maps_close(tmp
         quantize_onnx(tmp_path / "m.onnx", tmp_path / "x.onnx", ["decoder"], paths, calibration="kl")
     with pytest.raises(ValueError, match="no convolution in module.*'nope'"):
         quantize_onnx(tmp_path / "m.onnx", tmp_path / "x.onnx", ["decoder", "nope"], paths)
+    # the convolutions export.cpu_rewrites wrote (line_head.1 as a depthwise one and a sum) stay float
+    line = quantize_onnx(tmp_path / "m.onnx", tmp_path / "l.onnx", ["line_head"], paths)
+    assert len(line) == 1 and "model.line_head.0" in scopes[line[0]]
     with pytest.raises(ValueError, match="calibration images"):
         quantize_onnx(tmp_path / "m.onnx", tmp_path / "x.onnx", ["decoder"], [])
     (tmp_path / "bad.png").write_bytes(b"not an image")

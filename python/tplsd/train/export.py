@@ -13,7 +13,7 @@ import torch
 
 from .. import _core
 from ..codec import _over
-from .quantize import read_onnx
+from .quantize import REWRITTEN, read_onnx
 
 
 class _Outputs(torch.nn.Module):
@@ -67,9 +67,141 @@ def export_onnx(model, path: os.PathLike, *, family: Optional[str] = None, decod
         kept = [p for p in node.metadata_props if p.key != "pkg.torch.onnx.stack_trace"]
         del node.metadata_props[:]
         node.metadata_props.extend(kept)
+    cpu_rewrites(m)
     m.metadata_props.add(key="tplsd_spec", value=json.dumps(spec))
     onnx.save(m, os.fspath(path))
     return spec
+
+
+def cpu_rewrites(m) -> int:
+    """Rewrite, in exported graph ``m`` (an ``onnx.ModelProto``, in place), three patterns that ONNX
+    Runtime's CPU provider runs slowly into the same arithmetic in a form it runs faster (up to float
+    rounding); returns how many places were rewritten. The exported weights stay as they are and
+    where they are: the rewritten nodes compute what they need from them through nodes that ONNX
+    Runtime folds into constants when it loads the file, so :func:`load_onnx_weights` reads the
+    file as before. The new nodes keep the module names of the nodes they replace and carry the
+    metadata key :data:`REWRITTEN`; ``tplsd quantize`` leaves them float.
+
+    - A convolution to one channel (the line and root heads' last 3x3 layers): ONNX Runtime's
+      blocked layout pads its output to a block of channels and computes them all; as a depthwise
+      convolution and a 1x1 convolution that sums the channels it costs about a third.
+    - A bias-free 1x1 convolution of a channel concatenation (the projections before the deformable
+      convolutions read 64 channels of features and one gated line map, 65, which the blocked layout
+      cannot take): one convolution per part, summed.
+    - A batch norm after a bias-free ``DeformConv``, which ONNX Runtime does not fuse: folded into
+      its weights and bias."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    g = m.graph
+    inits = {t.name: t for t in g.initializer}
+    shapes = {v.name: [d.dim_value if d.HasField("dim_value") else None for d in v.type.tensor_type.shape.dim]
+              for v in onnx.shape_inference.infer_shapes(m).graph.value_info}
+    for v in list(g.input) + list(g.output):
+        shapes[v.name] = [d.dim_value if d.HasField("dim_value") else None for d in v.type.tensor_type.shape.dim]
+    producer = {o: n for n in g.node for o in n.output}
+    users: dict = {}
+    for n in g.node:
+        for i in n.input:
+            users.setdefault(i, []).append(n)
+    outputs = {o.name for o in g.output}
+
+    def only_user(name, node):
+        return name not in outputs and [u.name for u in users.get(name, [])] == [node.name]
+
+    def const(name, value, dtype=np.int64):
+        g.initializer.append(numpy_helper.from_array(np.asarray(value, dtype), name))
+        return name
+
+    def like(old, op, ins, outs, suffix, **attrs):  # a node in ``old``'s place, with its module names, marked
+        n = helper.make_node(op, ins, outs, name=f"{old.name}/{suffix}", **attrs)
+        n.metadata_props.extend(old.metadata_props)
+        n.metadata_props.add(key=REWRITTEN, value=suffix)
+        return n
+
+    def weight_shape(name):
+        return list(inits[name].dims) if name in inits else None
+
+    replace: dict = {}  # node name -> the nodes in its place ([] drops it)
+    for n in g.node:
+        if not n.name:  # (the exporter names every node; a rewrite is keyed by its name)
+            continue
+        attrs = {a.name: helper.get_attribute_value(a) for a in n.attribute}
+        w = weight_shape(n.input[1]) if n.op_type == "Conv" and len(n.input) > 1 else None
+        if w and w[0] == 1 and w[1] > 1 and max(w[2:]) > 1 and attrs.get("group", 1) == 1:
+            c, taps = w[1], w[2:]
+            dw, mid = f"{n.name}/depthwise_weight", f"{n.name}/depthwise"
+            shape = const(f"{n.name}/depthwise_shape", [c, 1] + taps)
+            ones = const(f"{n.name}/sum_weight", np.ones((1, c, 1, 1)), np.float32)
+            replace[n.name] = [like(n, "Reshape", [n.input[1], shape], [dw], "reshape"),
+                               like(n, "Conv", [n.input[0], dw], [mid], "depthwise", **{**attrs, "group": c}),
+                               like(n, "Conv", [mid, ones] + list(n.input[2:]), list(n.output), "sum")]
+            continue
+        cat = producer.get(n.input[0]) if w else None
+        if w and max(w[2:]) == 1 and len(n.input) == 2 and attrs.get("group", 1) == 1 and cat is not None \
+                and cat.op_type == "Concat" and helper.get_attribute_value(cat.attribute[0]) == 1 \
+                and only_user(n.input[0], n):
+            known = [(shapes.get(x) or [None, None])[1] for x in cat.input]
+            parts = [int(c) for c in known if c]
+            if len(parts) != len(known) or sum(parts) != w[1]:
+                continue  # a part's channel count unknown
+            split = const(f"{n.name}/split_sizes", parts)
+            ws = [f"{n.name}/weight_{j}" for j in range(len(parts))]
+            ys = [f"{n.name}/part_{j}" for j in range(len(parts))]
+            new = [like(n, "Split", [n.input[1], split], ws, "split", axis=1)]
+            new += [like(n, "Conv", [x, wj], [y], f"part_{j}", **attrs) for j, (x, wj, y) in enumerate(zip(cat.input, ws, ys))]
+            acc = ys[0]
+            for j, y in enumerate(ys[1:], 1):
+                out = n.output[0] if j == len(ys) - 1 else f"{n.name}/sum_{j}"
+                new.append(like(n, "Add", [acc, y], [out], f"sum_{j}"))
+                acc = out
+            replace[n.name], replace[cat.name] = new, []
+            continue
+        d = producer.get(n.input[0]) if n.op_type == "BatchNormalization" else None
+        bias = d.input[3] if d is not None and len(d.input) > 3 else ""
+        if d is not None and d.op_type == "DeformConv" and only_user(n.input[0], n) and all(x in inits for x in n.input[1:]) \
+                and (not bias or (bias in inits and not numpy_helper.to_array(inits[bias]).any())):  # no bias, or zeros
+            # Its parameters go on under the batch norm's own names, for load_onnx_weights: the exporter shares
+            # one initializer among equal tensors (a zero bias, say), which the batch norm node no longer names.
+            prefix = next((x.rsplit(".", 1)[0] for x in n.input[1:5] if x.startswith("model.")), None)
+            if prefix is None:
+                continue
+            fields = [f"{prefix}.{f}" for f in ("weight", "bias", "running_mean", "running_var")]
+            if any(own != x and own in inits for own, x in zip(fields, n.input[1:5])):
+                continue  # (a name taken by another tensor: left as it is)
+            for own, x in zip(fields, n.input[1:5]):
+                if own != x:
+                    inits[own] = numpy_helper.from_array(numpy_helper.to_array(inits[x]), own)
+                    g.initializer.append(inits[own])
+            gamma, beta, mean, var = fields
+            eps = const(f"{n.name}/epsilon", attrs.get("epsilon", 1e-5), np.float32)
+            ax = const(f"{n.name}/scale_shape", [-1, 1, 1, 1])
+            p = f"{n.name}/folded"
+            new = [like(n, "Add", [var, eps], [f"{p}_var"], "var"), like(n, "Sqrt", [f"{p}_var"], [f"{p}_std"], "std"),
+                   like(n, "Div", [gamma, f"{p}_std"], [f"{p}_scale"], "scale"),
+                   like(n, "Reshape", [f"{p}_scale", ax], [f"{p}_scale4"], "scale4"),
+                   like(n, "Mul", [d.input[1], f"{p}_scale4"], [f"{p}_weight"], "weight"),
+                   like(n, "Mul", [mean, f"{p}_scale"], [f"{p}_shift"], "shift"),
+                   like(n, "Sub", [beta, f"{p}_shift"], [f"{p}_bias"], "bias")]
+            ins = list(d.input) + [""] * (4 - len(d.input))
+            ins[1], ins[3] = f"{p}_weight", f"{p}_bias"
+            folded = helper.make_node("DeformConv", ins, list(n.output), name=d.name, domain=d.domain)
+            folded.attribute.extend(d.attribute)
+            folded.metadata_props.extend(d.metadata_props)
+            folded.metadata_props.add(key=REWRITTEN, value="folded")
+            replace[d.name], replace[n.name] = new + [folded], []
+    if not replace:
+        return 0
+    nodes = []
+    for n in g.node:
+        nodes.extend(replace.get(n.name, [n]))
+    del g.node[:]
+    g.node.extend(nodes)
+    used = {i for n in g.node for i in n.input}
+    kept = [t for t in g.initializer if t.name in used]
+    del g.initializer[:]
+    g.initializer.extend(kept)
+    return sum(1 for v in replace.values() if v)
 
 
 def load_onnx_weights(model, path: os.PathLike) -> List[str]:

@@ -22,6 +22,9 @@ QUANTIZE_MODULES = ("decoder", "line_head.0", "root_head.1", "root_head.2", "dis
 # to the rounding (MODEL_CARD.md, "Faster on a CPU: 8 bits").
 CALIBRATIONS = ("percentile", "minmax")
 PERCENTILE = 99.99
+# The metadata key of the nodes tplsd.train.export.cpu_rewrites writes in an exported file: quantize_onnx leaves them
+# float.
+REWRITTEN = "tplsd.cpu_rewrite"
 
 
 def in_module(name: str, module: str) -> bool:
@@ -74,8 +77,10 @@ def quantize_onnx(src: os.PathLike, dst: os.PathLike, modules: Sequence[str], im
     for node in model.graph.node:
         meta = {p.key: p.value for p in node.metadata_props}
         scopes = ast.literal_eval(meta.get("pkg.torch.onnx.name_scopes", "[]"))
+        if node.op_type != "Conv" or REWRITTEN in meta:  # the convolutions export.cpu_rewrites wrote stay float
+            continue
         for m in modules:  # scopes run "model", "model.<module>", ... (the export wraps the network as "model")
-            if node.op_type == "Conv" and any(in_module(s, f"model.{m}") for s in scopes):
+            if any(in_module(s, f"model.{m}") for s in scopes):
                 nodes.append(node.name)
                 found.add(m)
     if missing := [m for m in modules if m not in found]:
