@@ -825,8 +825,8 @@ def test_dynamic_export_runs_any_batch_and_size(tmp_path):
     from tplsd.train.export import export_onnx
     from tplsd.train.models import create_model
 
-    for name in ("tiny", "hg"):
-        m = create_model(name, input_size=64).eval()
+    for name, options in (("tiny", {}), ("hg", {}), ("mobile-mlsd", {"deform_in": 8})):  # the last: all of cpu_rewrites
+        m = create_model(name, input_size=64, **options).eval()
         export_onnx(m, tmp_path / f"{name}.onnx", dynamic=True)
         sess = ort.InferenceSession(str(tmp_path / f"{name}.onnx"))
         for shape in [(1, 3, 64, 64), (2, 3, 96, 128)]:
