@@ -89,7 +89,8 @@ def cpu_rewrites(m) -> int:
       convolutions read 64 channels of features and one gated line map, 65, which the blocked layout
       cannot take): one convolution per part, summed.
     - A batch norm after a bias-free ``DeformConv``, which ONNX Runtime does not fuse: folded into
-      its weights and bias."""
+      its weights and bias. Its parameters are then read under its own names (a parameter the
+      exporter shared with an equal tensor, a zero bias say, gets a copy under its name)."""
     import onnx
     from onnx import helper, numpy_helper
 
