@@ -97,9 +97,7 @@ def cpu_rewrites(m) -> int:
     g = m.graph
     inits = {t.name: t for t in g.initializer}
     shapes = {v.name: [d.dim_value if d.HasField("dim_value") else None for d in v.type.tensor_type.shape.dim]
-              for v in onnx.shape_inference.infer_shapes(m).graph.value_info}
-    for v in list(g.input) + list(g.output):
-        shapes[v.name] = [d.dim_value if d.HasField("dim_value") else None for d in v.type.tensor_type.shape.dim]
+              for v in list(onnx.shape_inference.infer_shapes(m).graph.value_info) + list(g.input) + list(g.output)}
     producer = {o: n for n in g.node for o in n.output}
     users: dict = {}
     for n in g.node:
@@ -164,10 +162,9 @@ def cpu_rewrites(m) -> int:
                 and (not bias or (bias in inits and not numpy_helper.to_array(inits[bias]).any())):  # no bias, or zeros
             # Its parameters go on under the batch norm's own names, for load_onnx_weights: the exporter shares
             # one initializer among equal tensors (a zero bias, say), which the batch norm node no longer names.
-            prefix = next((x.rsplit(".", 1)[0] for x in n.input[1:5] if x.startswith("model.")), None)
-            if prefix is None:
+            fields = _batchnorm_names(n)
+            if fields is None:
                 continue
-            fields = [f"{prefix}.{f}" for f in ("weight", "bias", "running_mean", "running_var")]
             if any(own != x and own in inits for own, x in zip(fields, n.input[1:5])):
                 continue  # (a name taken by another tensor: left as it is)
             for own, x in zip(fields, n.input[1:5]):
@@ -205,6 +202,15 @@ def cpu_rewrites(m) -> int:
     return sum(1 for v in replace.values() if v)
 
 
+def _batchnorm_names(node) -> Optional[List[str]]:
+    """The state-dict names (``model.<module>.weight``, ``bias``, ``running_mean``, ``running_var``) of
+    an exported BatchNormalization node's four parameters, from the first of its inputs named after
+    a module: the exporter shares one initializer among equal tensors, so the others may not be.
+    None when none is."""
+    prefix = next((x.rsplit(".", 1)[0] for x in node.input[1:5] if x.startswith("model.")), None)
+    return None if prefix is None else [f"{prefix}.{f}" for f in ("weight", "bias", "running_mean", "running_var")]
+
+
 def load_onnx_weights(model, path: os.PathLike) -> List[str]:
     """Load the weights of an ONNX file written by :func:`export_onnx` (the packaged default model,
     say) into ``model``, which must be the same network; ``ValueError`` naming the file and the
@@ -230,11 +236,11 @@ def load_onnx_weights(model, path: os.PathLike) -> List[str]:
             elif len(ins) <= b and node.op_type != "ConvTranspose" and ins[1] in weights:  # a zero bias is left out
                 named[ins[1][: -len("weight")] + "bias"] = np.zeros(weights[ins[1]].shape[0], weights[ins[1]].dtype)
         elif node.op_type == "BatchNormalization" and len(ins) == 5:
-            prefix = next((x.rsplit(".", 1)[0] for x in ins[1:] if x.startswith("model.")), None)
-            if prefix:
-                for field, x in zip(("weight", "bias", "running_mean", "running_var"), ins[1:]):
+            own = _batchnorm_names(node)
+            if own:
+                for name, x in zip(own, ins[1:]):
                     if x in weights:
-                        named[f"{prefix}.{field}"] = weights[x]
+                        named[name] = weights[x]
     named.update((k, v) for k, v in weights.items() if k.startswith("model."))
     own = model.state_dict()
     new, folded = {}, []
