@@ -161,6 +161,14 @@ def test_a_stage_is_checked_before_it_trains():
             cfg(a, b, {"name": "m", "blend": blend})
     with pytest.raises(ValueError, match="a name and a blend only"):
         cfg(a, b, {"name": "m", "blend": {"a": 0.5, "b": 0.5}, "config": {"optim": {"lr": 1.0}}})
+    # a stage taught by an earlier one: that stage's export, read with the spec in its metadata, at its input size
+    taught = cfg(a, b, {"name": "t", "init": "previous", "teacher": "a", "config": {"distill": {"root": 5.0}}})
+    assert {k: taught["distill"][k] for k in ("teacher", "spec", "scale", "root")} == \
+        {"teacher": str(Path("o") / "a" / "teacher.onnx"), "spec": "", "scale": 1.0, "root": 5.0}
+    with pytest.raises(ValueError, match="teacher = 'z'; expected"):
+        cfg(a, {"name": "t", "teacher": "z"})
+    with pytest.raises(ValueError, match="distill.teacher both name its teacher"):
+        cfg(a, {"name": "t", "teacher": "a", "config": {"distill": {"teacher": "m.pth"}}})
 
 
 def test_a_blend_stage_is_the_weighted_sum_of_its_parts(tmp_path):
@@ -252,6 +260,17 @@ log_every = 1
 name = "mean"
 blend = {{ first = 0.5, second = 0.5 }}
 
+[[stage]]
+name = "taught"
+init = "previous"
+teacher = "mean"
+[stage.config.data]
+val = ""
+[stage.config.optim]
+epochs = 1
+[stage.config.run]
+log_every = 1
+
 [export]
 family = "toy"
 [export.decode.refine]
@@ -334,6 +353,21 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     assert any(r["distill_root"] > 0 for r in steps)
     assert all(r["total"] == pytest.approx(50 * r["root"] + r["disp"] + 20 * r["line"] + r["distill"], rel=1e-4)
                for r in steps)
+    # the last stage learnt from the blend's maps: its export, made before the stage trained, is the blend's network
+    from tplsd.train.models import OnnxTeacher, _canonical
+    from tplsd.train.trainer import load_checkpoint
+
+    teacher_file = out / "mean" / "teacher.onnx"
+    assert teacher_file.stat().st_mtime >= (out / "mean" / "last.pt").stat().st_mtime
+    logged = [json.loads(line) for line in (out / "taught" / "log.jsonl").read_text().splitlines()]
+    assert any(r["kind"] == "train" and r["distill_root"] > 0 for r in logged)
+    blend, _ = load_checkpoint(out / "mean" / "last.pt")
+    x = torch.randint(0, 256, (2, 3, 64, 64)).float() / 127.5 - 1.0  # 8-bit images, as the teacher reads them
+    with torch.no_grad():
+        want = blend.eval()(x)
+    got = OnnxTeacher(teacher_file, "").maps(x)
+    torch.testing.assert_close(got["root"], want["root"], rtol=0, atol=1e-4)
+    torch.testing.assert_close(got["disp"], _canonical(want["disp"]), rtol=0, atol=1e-3)
     det = tplsd.Detector(out / "model.onnx")
     assert det.spec["family"] == "toy" and det.spec["decode"]["refine"]["merge_px"] == 1.5 and det.input_size == (64, 64)
     assert det.spec["normalize"] == {"mean_std": {"mean": [0.5] * 3, "std": [0.5] * 3}}

@@ -398,7 +398,8 @@ class OnnxTeacher:
     reads it at its own input size as it does at inference. Its root and displacement maps come
     back as :meth:`MlsdTiny.maps` gives them: at the student's map size (half the batch's), the
     displacements in the student's map pixels and in canonical endpoint order. Takes what a
-    ``mobile`` network takes (RGB, ``x / 127.5 - 1``).
+    ``mobile`` network takes (RGB, ``x / 127.5 - 1``). ``spec`` ``""``: the spec in the file's
+    metadata (a ``tplsd export`` file, such as a recipe stage's ``teacher``).
 
     ``root_output`` names a tensor of the graph to read as the root map instead of the spec's
     output, added to the graph's outputs: M-LSD's ``_maps`` files apply NMS to their ``scores``
@@ -419,7 +420,7 @@ class OnnxTeacher:
                 raise ValueError(f"{path}: no tensor {root_output!r} in the graph (distill.root_output)")
             graph.graph.output.append(onnx.helper.make_empty_tensor_value_info(root_output))
             model = graph.SerializeToString()
-        self.det = Detector(model, spec, threads=threads)
+        self.det = Detector(model, spec or None, threads=threads)  # "": the spec in the file's metadata
         self.root_name = root_output or self.det.spec["root_output"]
         self.disp_name = self.det.spec["disp_output"]
         self.logits = bool(self.det.spec["decode"]["logits"])

@@ -14,7 +14,11 @@
    ``init = "NAME"``, an earlier stage) starts from that stage's last weights and inherits its
    config: it states what differs. A stage with ``blend = {NAME = WEIGHT, ...}`` trains nothing:
    its weights are the weighted sum of those earlier stages' last weights (the weights sum to 1;
-   :func:`blend_stages`), for example the mean of two runs from the same start.
+   :func:`blend_stages`), for example the mean of two runs from the same start. A stage with
+   ``teacher = "NAME"`` (an earlier stage) is taught map for map by that stage's weights: they are
+   exported to ``OUT/<NAME>/teacher.onnx`` (again whenever its ``last.pt`` is newer) and become the
+   stage's ``[distill]`` teacher (:class:`~tplsd.train.models.OnnxTeacher`, at the export's input
+   size), for example a faster network taught by the slower one it started from.
 3. ``[export]``: the last stage's ``last.pt`` exported to ``OUT/model.onnx`` (or ``--export
    PATH``) with the decoding settings of ``[export.decode]`` and, with ``calibrate = true``, the
    threshold at the best sF10 on the validation split. With ``[export.quantize]`` (``modules``, the
@@ -127,10 +131,10 @@ def stage_config(recipe: Dict[str, Any], k: int, out: Path) -> Dict[str, Any]:
     from .trainer import DEFAULTS, _merge
 
     st = recipe["stage"][k]
-    unknown = sorted(set(st) - {"name", "init", "config", "blend"})
+    unknown = sorted(set(st) - {"name", "init", "config", "blend", "teacher"})
     if unknown or "name" not in st:
-        raise ValueError(f"recipe stage {st.get('name', k + 1)!r}: a stage has a name, an optional init "
-                         f"and a config, or a blend" + (f"; unknown key {unknown[0]!r}" if unknown else ""))
+        raise ValueError(f"recipe stage {st.get('name', k + 1)!r}: a stage has a name, an optional init, "
+                         f"teacher and config, or a blend" + (f"; unknown key {unknown[0]!r}" if unknown else ""))
     if "blend" in st:
         parts = _blend_parts(recipe, k)
         return stage_config(recipe, parts[0][0], out)  # the model (and export settings) of its first part
@@ -142,7 +146,36 @@ def stage_config(recipe: Dict[str, Any], k: int, out: Path) -> Dict[str, Any]:
     else:
         cfg = copy.deepcopy(DEFAULTS)
     _merge(cfg, st.get("config", {}), f"recipe stage {st['name']!r}")
+    if "teacher" in st:
+        if "teacher" in st.get("config", {}).get("distill", {}):
+            raise ValueError(f"recipe stage {st['name']!r}: teacher = {st['teacher']!r} and distill.teacher both "
+                             "name its teacher; keep one")
+        cfg["distill"].update(teacher=str(teacher_path(recipe, k, out)), spec="", root_output="", scale=1.0)
     return cfg
+
+
+def teacher_path(recipe: Dict[str, Any], k: int, out: Path) -> Path:
+    """Where stage ``k``'s ``teacher`` (an earlier stage) is exported: ``OUT/<NAME>/teacher.onnx``."""
+    j = _earlier(recipe, k, recipe["stage"][k]["teacher"], "teacher")
+    return out / recipe["stage"][j]["name"] / "teacher.onnx"
+
+
+def export_teacher(recipe: Dict[str, Any], k: int, out: Path) -> Path:
+    """Stage ``k``'s teacher: its stage's ``last.pt`` exported to :func:`teacher_path` with its own
+    decoding, unless that file is already newer than the checkpoint. Returns the path."""
+    from .export import export_onnx
+    from .trainer import load_checkpoint
+
+    path = teacher_path(recipe, k, out)
+    last = path.parent / "last.pt"
+    if not last.exists():
+        raise ValueError(f"recipe stage {recipe['stage'][k]['name']!r}: its teacher's weights {last} are missing")
+    if not path.exists() or path.stat().st_mtime < last.stat().st_mtime:
+        model, _ = load_checkpoint(last)
+        tmp = path.with_suffix(".tmp.onnx")
+        export_onnx(model, tmp)
+        os.replace(tmp, path)  # never a half-written teacher
+    return path
 
 
 def _earlier(recipe: Dict[str, Any], k: int, name: Any, key: str) -> int:
@@ -246,6 +279,8 @@ def run(name_or_path: str, shared: str, out: Optional[str] = None, export: Optio
         if last.exists() and _finished(last, cfg):  # raise the stage's optim.epochs to train it on
             continue
         print(f"recipe stage {k + 1}/{len(recipe['stage'])}: {st['name']}", file=sys.stderr)
+        if "teacher" in st:
+            export_teacher(recipe, k, out_dir)
         train(cfg, stage_dir, last if last.exists() else None, progress=progress)
         if not _finished(last, cfg):
             print(f"stage {st['name']!r} stopped early (run.max_steps); run the same command to resume",
