@@ -81,10 +81,10 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
     "loss": {"root": 50.0, "disp": 1.0, "line": 20.0, "direction": 0.0},
     # teacher: M-LSD tiny's .pth, run beside the student on the same augmented batch resized by
     # scale (models.MlsdTiny.maps), or a tri-point .onnx model with its spec (models.OnnxTeacher,
-    # e.g. M-LSD large; spec "": the file's own; scale 1: it reads at its own input size; root_output:
-    # a tensor of its graph to read as the root map, for files whose root output is NMS'd); its root and displacement maps are
-    # soft targets for the student's, added to the loss with these weights (losses.distill_loss).
-    # Needs a `mobile` network.
+    # e.g. M-LSD large; spec "": the file's own; scale 1: it reads at its own input size;
+    # root_output: a tensor of its graph to read as the root map, for files whose root output is
+    # NMS'd); its root and displacement maps are soft targets for the student's, added to the loss
+    # with these weights (losses.distill_loss). Needs a `mobile` network.
     "distill": {"teacher": "", "spec": "mlsd", "root_output": "", "scale": 1.0, "root": 50.0, "disp": 1.0, "min_score": 0.1},
     # tplsd.encode's settings; along_radius > 0 adds displacement targets near every segment;
     # score_full > 0 sets each labelled line's root peak to min(1, score / score_full), the scores
