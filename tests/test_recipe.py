@@ -368,6 +368,7 @@ def test_a_recipe_labels_trains_resumes_and_exports(photos, shared, tmp_path, ca
     got = OnnxTeacher(teacher_file, "").maps(x)
     torch.testing.assert_close(got["root"], want["root"], rtol=0, atol=1e-4)
     torch.testing.assert_close(got["disp"], _canonical(want["disp"]), rtol=0, atol=1e-3)
+    torch.testing.assert_close(got["line"], want["line"], rtol=0, atol=1e-4)  # for distill.line
     det = tplsd.Detector(out / "model.onnx")
     assert det.spec["family"] == "toy" and det.spec["decode"]["refine"]["merge_px"] == 1.5 and det.input_size == (64, 64)
     assert det.spec["normalize"] == {"mean_std": {"mean": [0.5] * 3, "std": [0.5] * 3}}

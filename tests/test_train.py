@@ -394,6 +394,15 @@ def test_distill_loss_compares_displacements_only_where_the_teacher_sees_a_root(
     p = distill_loss(near, teacher, w_root=50.0, w_disp=2.0)
     assert float(p["distill_disp"]) == pytest.approx(0.5)  # smooth L1 of 1.0, over the 3x3 windows
     assert float(p["distill"]) == pytest.approx(50 * float(p["distill_root"]) + 2 * 0.5)
+    # the line map, from a teacher that has one, when weighted; a teacher without one is refused
+    assert "distill_line" not in p
+    line_t = (torch.rand(2, 1, 16, 16) > 0.8).float() * 0.9
+    near["line"] = torch.rand(2, 1, 16, 16).clamp(0.01, 0.99)
+    q = distill_loss(near, {**teacher, "line": line_t}, w_root=50.0, w_disp=2.0, w_line=20.0)
+    assert float(q["distill_line"]) == pytest.approx(float(weighted_bce(near["line"], line_t)))
+    assert float(q["distill"]) == pytest.approx(float(p["distill"]) + 20 * float(q["distill_line"]))
+    with pytest.raises(ValueError, match="distill.line > 0 needs a teacher with a line map"):
+        distill_loss(near, teacher, w_line=1.0)
 
 
 def test_the_teacher_reads_only_the_images_it_teaches():
@@ -435,6 +444,13 @@ def test_the_teacher_reads_only_the_images_it_teaches():
     root = student["root"].clone().requires_grad_()
     distill_batch(teacher, x, {**student, "root": root}, torch.zeros(3), dist)["distill"].backward()
     assert root.grad is not None and not root.grad.any()  # in the graph, with no pull: the step's total backpropagates
+    # with distill.line, the taught images' line maps too
+    maps["line"] = torch.rand(3, 1, 16, 16)
+    lined = distill_batch(teacher, x, student, torch.tensor([1.0, 0.0, 1.0]), {**dist, "line": 20.0})
+    alone = distill_loss({k: v[keep] for k, v in student.items()}, {k: v[keep] for k, v in maps.items()}, w_line=20.0)
+    for k in ("distill_line", "distill"):
+        assert float(lined[k]) == pytest.approx(float(alone[k]), rel=1e-6), k
+    assert float(distill_batch(teacher, x, student, torch.zeros(3), {**dist, "line": 20.0})["distill_line"]) == 0.0
 
 
 def test_onnx_weights_load_back_where_folded_convs_have_biases(tmp_path):

@@ -300,8 +300,8 @@ def test_keep_freed_memory_keeps_a_large_freed_block_for_reuse():
 
 def test_an_onnx_teacher_teaches_in_training(tmp_path, mlsd_dir):
     """[distill] with an ONNX teacher (M-LSD tiny 512's _maps file, its dense root map by
-    root_output): both distillation terms are in the logged loss; a teacher scale other than 1 is
-    refused before training."""
+    root_output): both distillation terms are in the logged loss; a teacher scale other than 1, and
+    distill.line with a teacher that has no line map, are refused before training."""
     teacher = [f"distill.teacher='{mlsd_dir / 'mlsd_tiny_512_maps.onnx'}'", "distill.root_output='Transpose__305:0'"]
     net = ["model.name='mobile-mlsd'", "model.input_size=64"]
     cfg = load_config("tiny", SMALL + [*net, "optim.epochs=1", *teacher])
@@ -313,6 +313,9 @@ def test_an_onnx_teacher_teaches_in_training(tmp_path, mlsd_dir):
                for e in steps)
     with pytest.raises(ValueError, match="an ONNX teacher reads each image at its file's input size"):
         train(load_config("tiny", SMALL + [*net, "optim.epochs=1", "distill.scale=1.6", *teacher]), tmp_path / "b",
+              progress=False)
+    with pytest.raises(ValueError, match="distill.line = 1.0: the teacher .*mlsd_tiny_512_maps.onnx has no line map"):
+        train(load_config("tiny", SMALL + [*net, "optim.epochs=1", "distill.line=1.0", *teacher]), tmp_path / "c",
               progress=False)
 
 

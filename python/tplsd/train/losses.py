@@ -67,16 +67,23 @@ def tplsd_loss(out: Dict[str, torch.Tensor], targets: Dict[str, torch.Tensor], w
 
 
 def distill_loss(out: Dict[str, torch.Tensor], teacher: Dict[str, torch.Tensor], min_score: float = 0.1,
-                 w_root: float = 50.0, w_disp: float = 1.0) -> Dict[str, torch.Tensor]:
+                 w_root: float = 50.0, w_disp: float = 1.0, w_line: float = 0.0) -> Dict[str, torch.Tensor]:
     """Map-for-map distillation from a teacher with the same tri-point maps (:class:`MlsdTiny`):
     the root map against the teacher's as a soft target (the weighted BCE of the labels), the
     displacements by smooth L1 wherever the teacher's root map, max-pooled 3x3, reaches
-    ``min_score`` (where it places a segment's midpoint, its displacements mean something).
-    Images the teacher does not teach (``data.mix``'s ``distill = false``) are left out before:
-    ``trainer.distill_batch``."""
+    ``min_score`` (where it places a segment's midpoint, its displacements mean something), and,
+    with ``w_line > 0``, the line map against the teacher's as a soft target (a teacher with a line
+    map: a TP-LSD file, :class:`OnnxTeacher`). Images the teacher does not teach (``data.mix``'s
+    ``distill = false``) are left out before: ``trainer.distill_batch``."""
     t_root = teacher["root"].float()
     mask = (F.max_pool2d(t_root, 3, 1, 1) >= min_score).float()
     parts = {"distill_root": weighted_bce(out["root"], t_root),
              "distill_disp": displacement_loss(out["disp"], teacher["disp"].float(), mask)}
     parts["distill"] = w_root * parts["distill_root"] + w_disp * parts["distill_disp"]
+    if w_line > 0:
+        if "line" not in teacher:
+            raise ValueError("distill.line > 0 needs a teacher with a line map (a TP-LSD .onnx file); "
+                             "this teacher gives root and displacement maps only")
+        parts["distill_line"] = weighted_bce(out["line"], teacher["line"].float())
+        parts["distill"] = parts["distill"] + w_line * parts["distill_line"]
     return parts

@@ -423,6 +423,7 @@ class OnnxTeacher:
         self.det = Detector(model, spec or None, threads=threads)  # "": the spec in the file's metadata
         self.root_name = root_output or self.det.spec["root_output"]
         self.disp_name = self.det.spec["disp_output"]
+        self.line_name = self.det.spec.get("line_output")  # TP-LSD files: a line map too (distill.line)
         self.logits = bool(self.det.spec["decode"]["logits"])
 
     def maps(self, x: torch.Tensor, scale: float = 1.0) -> Dict[str, torch.Tensor]:
@@ -431,9 +432,11 @@ class OnnxTeacher:
                              f"({self.det.input_size}); scale is for a .pth teacher, leave it at 1")
         h, w = x.shape[-2:]
         images = ((x.detach().float().cpu() + 1.0) * 127.5).round().clamp(0, 255).to(torch.uint8)
-        roots, disps = [], []
+        roots, disps, lines = [], [], []
         for im in images.permute(0, 2, 3, 1).numpy():
             o = self.det.run(im)
+            if self.line_name:
+                lines.append(torch.from_numpy(o[self.line_name].squeeze()))
             r, d = o[self.root_name].squeeze(), o[self.disp_name].squeeze()
             if r.ndim != 2 or d.ndim != 3 or 4 not in (d.shape[0], d.shape[-1]):
                 raise ValueError(f"teacher outputs {self.root_name!r} {o[self.root_name].shape} and {self.disp_name!r} "
@@ -448,7 +451,13 @@ class OnnxTeacher:
         root = F.interpolate(root, size=size, mode="bilinear", align_corners=False)
         disp = F.interpolate(disp, size=size, mode="bilinear", align_corners=False)
         disp = disp * torch.tensor([size[1] / tw, size[0] / th] * 2).view(1, 4, 1, 1)
-        return {"root": root.to(x.device), "disp": _canonical(disp).to(x.device)}
+        maps = {"root": root.to(x.device), "disp": _canonical(disp).to(x.device)}
+        if lines:
+            line = torch.stack(lines)[:, None]
+            if self.logits:
+                line = torch.sigmoid(line)
+            maps["line"] = F.interpolate(line, size=size, mode="bilinear", align_corners=False).to(x.device)
+        return maps
 
 
 def _read_state(path) -> Dict[str, torch.Tensor]:

@@ -84,8 +84,10 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
     # e.g. M-LSD large; spec "": the file's own; scale 1: it reads at its own input size;
     # root_output: a tensor of its graph to read as the root map, for files whose root output is
     # NMS'd); its root and displacement maps are soft targets for the student's, added to the loss
-    # with these weights (losses.distill_loss). Needs a `mobile` network.
-    "distill": {"teacher": "", "spec": "mlsd", "root_output": "", "scale": 1.0, "root": 50.0, "disp": 1.0, "min_score": 0.1},
+    # with these weights (losses.distill_loss); line > 0 also its line map (a TP-LSD .onnx teacher).
+    # Needs a `mobile` network.
+    "distill": {"teacher": "", "spec": "mlsd", "root_output": "", "scale": 1.0, "root": 50.0, "disp": 1.0, "line": 0.0,
+                "min_score": 0.1},
     # tplsd.encode's settings; along_radius > 0 adds displacement targets near every segment;
     # score_full > 0 sets each labelled line's root peak to min(1, score / score_full), the scores
     # of `tplsd label` (a teacher's confidence; lines without scores keep peak 1)
@@ -434,12 +436,14 @@ def distill_batch(teacher, x: torch.Tensor, out: Dict[str, torch.Tensor], taught
         keep = torch.nonzero(taught.to(x.device) > 0).flatten()
         if len(keep) == 0:
             zero = out["root"].sum() * 0.0
-            return {"distill_root": zero, "distill_disp": zero, "distill": zero}
+            parts = {"distill_root": zero, "distill_disp": zero, "distill": zero}
+            return {**parts, "distill_line": zero} if float(dist.get("line", 0.0)) > 0 else parts
         if len(keep) < len(x):
-            x, out = x[keep], {k: out[k][keep] for k in ("root", "disp")}
+            x, out = x[keep], {k: out[k][keep] for k in ("root", "disp", "line")}
     with torch.no_grad():
         t_maps = teacher.maps(x, float(dist["scale"]))
-    return distill_loss(out, t_maps, float(dist["min_score"]), float(dist["root"]), float(dist["disp"]))
+    return distill_loss(out, t_maps, float(dist["min_score"]), float(dist["root"]), float(dist["disp"]),
+                        float(dist.get("line", 0.0)))
 
 
 def keep_freed_memory() -> bool:
@@ -574,6 +578,9 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
             teacher.maps(torch.zeros(1, 3, 32, 32), float(dist["scale"]))  # its scale and outputs, checked now
         else:
             teacher = MlsdTiny.load(dist["teacher"]).to(device)
+        if float(dist["line"]) > 0 and not getattr(teacher, "line_name", None):
+            raise ValueError(f"distill.line = {dist['line']}: the teacher {dist['teacher']} has no line map "
+                             f"(a TP-LSD .onnx file has one); set distill.line = 0")
     log = _Log(out, main)
     log.write(step, "start", {"world_size": world, "device": str(device),
                               "parameters": sum(p.numel() for p in model.parameters())})
