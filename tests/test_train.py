@@ -399,7 +399,11 @@ def test_distill_loss_compares_displacements_only_where_the_teacher_sees_a_root(
     line_t = (torch.rand(2, 1, 16, 16) > 0.8).float() * 0.9
     near["line"] = torch.rand(2, 1, 16, 16).clamp(0.01, 0.99)
     q = distill_loss(near, {**teacher, "line": line_t}, w_root=50.0, w_disp=2.0, w_line=20.0)
-    assert float(q["distill_line"]) == pytest.approx(float(weighted_bce(near["line"], line_t)))
+    assert float(q["distill_line"]) == pytest.approx(float(torch.nn.functional.binary_cross_entropy(near["line"], line_t)))
+    # plain BCE: the teacher's own map is the minimum (the weighted BCE of the labels would pull it up)
+    grad = torch.full_like(line_t, 0.3).requires_grad_()
+    distill_loss({**near, "line": grad}, {**teacher, "line": torch.full_like(line_t, 0.3)}, w_line=1.0)["distill"].backward()
+    assert float(grad.grad.abs().max()) < 1e-6
     assert float(q["distill"]) == pytest.approx(float(p["distill"]) + 20 * float(q["distill_line"]))
     with pytest.raises(ValueError, match="distill.line > 0 needs a teacher with a line map"):
         distill_loss(near, teacher, w_line=1.0)

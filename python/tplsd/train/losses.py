@@ -72,8 +72,8 @@ def distill_loss(out: Dict[str, torch.Tensor], teacher: Dict[str, torch.Tensor],
     the root map against the teacher's as a soft target (the weighted BCE of the labels), the
     displacements by smooth L1 wherever the teacher's root map, max-pooled 3x3, reaches
     ``min_score`` (where it places a segment's midpoint, its displacements mean something), and,
-    with ``w_line > 0``, the line map against the teacher's as a soft target (a teacher with a line
-    map: a TP-LSD file, :class:`OnnxTeacher`). Images the teacher does not teach (``data.mix``'s
+    with ``w_line > 0``, the line map against the teacher's by plain BCE, whose minimum is the
+    teacher's map (a teacher with a line map: a TP-LSD file, :class:`OnnxTeacher`). Images the teacher does not teach (``data.mix``'s
     ``distill = false``) are left out before: ``trainer.distill_batch``."""
     t_root = teacher["root"].float()
     mask = (F.max_pool2d(t_root, 3, 1, 1) >= min_score).float()
@@ -84,6 +84,8 @@ def distill_loss(out: Dict[str, torch.Tensor], teacher: Dict[str, torch.Tensor],
         if "line" not in teacher:
             raise ValueError("distill.line > 0 needs a teacher with a line map (a TP-LSD .onnx file); "
                              "this teacher gives root and displacement maps only")
-        parts["distill_line"] = weighted_bce(out["line"], teacher["line"].float())
+        # Plain BCE: against a soft target its minimum is the teacher's value, where the labels' weighted
+        # BCE would pull each value above it (measured: a line map further from the teacher's than before).
+        parts["distill_line"] = F.binary_cross_entropy(out["line"].clamp(1e-6, 1 - 1e-6), teacher["line"].float())
         parts["distill"] = parts["distill"] + w_line * parts["distill_line"]
     return parts
