@@ -73,8 +73,9 @@ def distill_loss(out: Dict[str, torch.Tensor], teacher: Dict[str, torch.Tensor],
     displacements by smooth L1 wherever the teacher's root map, max-pooled 3x3, reaches
     ``min_score`` (where it places a segment's midpoint, its displacements mean something), and,
     with ``w_line > 0``, the line map against the teacher's by plain BCE, whose minimum is the
-    teacher's map (a teacher with a line map: a TP-LSD file, :class:`OnnxTeacher`). Images the teacher does not teach (``data.mix``'s
-    ``distill = false``) are left out before: ``trainer.distill_batch``."""
+    teacher's map (a teacher with a line map: a TP-LSD file, :class:`OnnxTeacher`). Images the
+    teacher does not teach (``data.mix``'s ``distill = false``) are left out before:
+    ``trainer.distill_batch``."""
     t_root = teacher["root"].float()
     mask = (F.max_pool2d(t_root, 3, 1, 1) >= min_score).float()
     parts = {"distill_root": weighted_bce(out["root"], t_root),
