@@ -262,6 +262,9 @@ def test_the_direction_term_is_in_the_logged_loss(tmp_path):
     with pytest.raises(ValueError, match="loss.direction = -1: expected a weight of 0 or more"):
         train(small(1, "loss.direction=-1"), tmp_path / "b", progress=False)
     assert not (tmp_path / "b").exists()  # refused before anything was written
+    with pytest.raises(ValueError, match="distill.line = -0.5: expected a weight of 0 or more"):
+        train(small(1, "distill.line=-0.5"), tmp_path / "c", progress=False)
+    assert not (tmp_path / "c").exists()
 
 
 def test_cpu_training_keeps_freed_memory_unless_told_not_to(tmp_path, monkeypatch):

@@ -481,9 +481,10 @@ def train(cfg: Dict[str, Any], out: os.PathLike, resume: Optional[os.PathLike] =
             saved["optim"][key] = cfg["optim"][key]
         saved["run"] = cfg["run"]
         cfg = saved
-    for k, v in cfg["loss"].items():  # before anything is built or written
-        if not float(v) >= 0:
-            raise ValueError(f"loss.{k} = {v!r}: expected a weight of 0 or more")
+    weights = [("loss", k) for k in cfg["loss"]] + [("distill", k) for k in ("root", "disp", "line")]
+    for section, k in weights:  # before anything is built or written
+        if not float(cfg[section][k]) >= 0:
+            raise ValueError(f"{section}.{k} = {cfg[section][k]!r}: expected a weight of 0 or more")
     run = cfg["run"]
     if not isinstance(run["keep_memory"], bool):
         raise ValueError(f"run.keep_memory = {run['keep_memory']!r}: expected true or false")
