@@ -435,12 +435,16 @@ class OnnxTeacher:
         roots, disps, lines = [], [], []
         for im in images.permute(0, 2, 3, 1).numpy():
             o = self.det.run(im)
-            if self.line_name:
-                lines.append(torch.from_numpy(o[self.line_name].squeeze()))
             r, d = o[self.root_name].squeeze(), o[self.disp_name].squeeze()
             if r.ndim != 2 or d.ndim != 3 or 4 not in (d.shape[0], d.shape[-1]):
                 raise ValueError(f"teacher outputs {self.root_name!r} {o[self.root_name].shape} and {self.disp_name!r} "
                                  f"{o[self.disp_name].shape}: expected one root map and four displacement maps")
+            if self.line_name:
+                lm = o[self.line_name].squeeze()
+                if lm.shape != r.shape:
+                    raise ValueError(f"teacher output {self.line_name!r} {o[self.line_name].shape}: expected one line "
+                                     f"map of the root map's size {r.shape}")
+                lines.append(torch.from_numpy(lm))
             roots.append(torch.from_numpy(r))
             disps.append(torch.from_numpy(d if d.shape[0] == 4 else d.transpose(2, 0, 1).copy()))
         root, disp = torch.stack(roots)[:, None], torch.stack(disps)
