@@ -375,6 +375,27 @@ def test_an_onnx_teacher_gives_its_dense_maps_in_the_students_map_pixels(mlsd_di
         features.maps(x)  # the head's whole output (many channels), not one root map
 
 
+def test_an_onnx_teacher_with_a_line_map_gives_it_at_the_students_size():
+    """A TP-LSD file (the packaged model) as OnnxTeacher: its line map comes with the root and
+    displacement maps, resampled as they are (for distill.line); one of another size is refused."""
+    from tplsd.train.models import OnnxTeacher
+
+    teacher = OnnxTeacher(tplsd.default_model_path(), "", threads=2)
+    x = torch.rand(1, 3, 64, 64) * 2 - 1
+    maps = teacher.maps(x)
+    assert maps["line"].shape == maps["root"].shape == (1, 1, 32, 32)
+    assert 0 <= float(maps["line"].min()) and float(maps["line"].max()) <= 1  # probabilities, as the student's
+
+    class Odd:  # a file whose line output is not the root map's size
+        def run(self, im):
+            return {"root": np.zeros((1, 1, 8, 8), np.float32), "disp": np.zeros((1, 4, 8, 8), np.float32),
+                    "line": np.zeros((1, 1, 4, 4), np.float32)}
+
+    teacher.det, teacher.root_name, teacher.disp_name, teacher.line_name = Odd(), "root", "disp", "line"
+    with pytest.raises(ValueError, match=r"teacher output 'line' \(1, 1, 4, 4\): expected one line map of the root"):
+        teacher.maps(x)
+
+
 def test_distill_loss_compares_displacements_only_where_the_teacher_sees_a_root():
     from tplsd.train.losses import distill_loss, weighted_bce
 
