@@ -397,7 +397,8 @@ class OnnxTeacher:
     back in 8 bits, goes through :class:`tplsd.Detector`'s preprocessing and model, so the model
     reads it at its own input size as it does at inference. Its root and displacement maps come
     back as :meth:`MlsdTiny.maps` gives them: at the student's map size (half the batch's), the
-    displacements in the student's map pixels and in canonical endpoint order. Takes what a
+    displacements in the student's map pixels and in canonical endpoint order; a TP-LSD file's line
+    map comes back too, at that size (``line``, for ``distill.line``). Takes what a
     ``mobile`` network takes (RGB, ``x / 127.5 - 1``). ``spec`` ``""``: the spec in the file's
     metadata (a ``tplsd export`` file, such as a recipe stage's ``teacher``).
 
