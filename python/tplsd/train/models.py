@@ -448,20 +448,19 @@ class OnnxTeacher:
                 lines.append(torch.from_numpy(lm))
             roots.append(torch.from_numpy(r))
             disps.append(torch.from_numpy(d if d.shape[0] == 4 else d.transpose(2, 0, 1).copy()))
-        root, disp = torch.stack(roots)[:, None], torch.stack(disps)
-        if self.logits:
-            root = torch.sigmoid(root)
-        th, tw = root.shape[-2:]
+        th, tw = roots[0].shape
         size = (h // 2, w // 2)
-        root = F.interpolate(root, size=size, mode="bilinear", align_corners=False)
-        disp = F.interpolate(disp, size=size, mode="bilinear", align_corners=False)
+
+        def probabilities(ms):  # the root and line maps: as probabilities, at the student's size
+            m = torch.stack(ms)[:, None]
+            m = torch.sigmoid(m) if self.logits else m
+            return F.interpolate(m, size=size, mode="bilinear", align_corners=False).to(x.device)
+
+        disp = F.interpolate(torch.stack(disps), size=size, mode="bilinear", align_corners=False)
         disp = disp * torch.tensor([size[1] / tw, size[0] / th] * 2).view(1, 4, 1, 1)
-        maps = {"root": root.to(x.device), "disp": _canonical(disp).to(x.device)}
+        maps = {"root": probabilities(roots), "disp": _canonical(disp).to(x.device)}
         if lines:
-            line = torch.stack(lines)[:, None]
-            if self.logits:
-                line = torch.sigmoid(line)
-            maps["line"] = F.interpolate(line, size=size, mode="bilinear", align_corners=False).to(x.device)
+            maps["line"] = probabilities(lines)
         return maps
 
 
